@@ -162,3 +162,43 @@ def test_load_data_to_device_converts_arrays_and_keeps_metadata():
     out = load_data_to_device(batch, "cpu")
     assert out["points"].dtype == torch.float32 and out["image_shape"].dtype == torch.int32
     assert isinstance(out["frame_id"], np.ndarray) and out["batch_size"] == 1
+
+
+# --------------------------------------------------------------------- spconv 1.x / 2.1 weight layouts on load
+@vfe.register
+class ToySparseVFE(nn.Module):
+    """A VFE holding sparse convs, so the template's layout conversion has something to convert."""
+
+    def __init__(self, model_cfg, num_point_features, **kwargs):
+        super().__init__()
+        from pcdet_trail.ops import spconv
+
+        self.conv_in = spconv.SubMConv3d(num_point_features, 16, 3, bias=False, indice_key="subm1")
+        self.conv_down = spconv.SparseConv3d(16, 32, (3, 1, 1), stride=(2, 1, 1), bias=False)
+
+    def get_output_feature_dim(self):
+        return 32
+
+
+def _sparse_cfg():
+    return EasyDict(NAME="ToyNet", VFE={"NAME": "ToySparseVFE"})
+
+
+@pytest.mark.parametrize("layout", ["1.x", "2.1-native"])
+def test_old_spconv_weight_layouts_load_exactly(tmp_path, layout, caplog):
+    torch.manual_seed(3)
+    source = build_network(_sparse_cfg(), num_class=2, dataset=_dataset())
+    state = source.state_dict()
+    assert state["vfe.conv_in.weight"].shape == (16, 3, 3, 3, 4)  # [out, kD, kH, kW, in]
+    old = dict(state)
+    for key in ["vfe.conv_in.weight", "vfe.conv_down.weight"]:
+        w = state[key]  # (out, kD, kH, kW, in)
+        old[key] = w.permute(1, 2, 3, 4, 0) if layout == "1.x" else w.permute(1, 2, 3, 0, 4)
+    torch.save({"model_state": old}, tmp_path / "old.pth")
+    target = build_network(_sparse_cfg(), num_class=2, dataset=_dataset())
+    with caplog.at_level(logging.INFO, logger="pcdet_trail"):
+        target.load_params_from_file(tmp_path / "old.pth", to_cpu=True)
+    for key, val in state.items():
+        assert torch.equal(target.state_dict()[key], val), key
+    total = len(state)
+    assert f"==> Done (loaded {total}/{total})" in caplog.text
