@@ -1,0 +1,1 @@
+"""KITTI object detection in OpenPCDet's layout (`data/kitti/{ImageSets,training,testing}`)."""

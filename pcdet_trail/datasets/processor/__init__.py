@@ -1,0 +1,1 @@
+"""Per-sample processing after augmentation: range masking, shuffling, sampling, voxelisation, feature encoding."""

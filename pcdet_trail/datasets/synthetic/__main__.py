@@ -1,0 +1,81 @@
+"""LiDAR simulator command line: writes a KITTI or Waymo (OpenPCDet processed) dataset.
+
+    python -m pcdet_trail.datasets.synthetic --out data/kitti --format kitti --frames 100 --seed 0 --create_infos
+
+then train as on real data (`--create_infos` runs create_kitti_infos / create_waymo_infos on the output;
+without it, run that command yourself with `--data_path DIR`). The same seed gives the same bytes.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import List, Optional
+
+from ...utils import common_utils
+from . import kitti_writer, sensor, waymo_writer
+
+DATASET_CFGS = {"kitti": "cfgs/dataset_configs/kitti_dataset.yaml", "waymo": "cfgs/dataset_configs/waymo_dataset.yaml"}
+
+
+def parse_args(argv: Optional[List[str]]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m pcdet_trail.datasets.synthetic", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", required=True, help="output dataset root (e.g. data/kitti)")
+    parser.add_argument("--format", choices=["kitti", "waymo"], default="kitti")
+    parser.add_argument("--frames", type=int, default=100, help="labelled frames (KITTI: training/, split train/val)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--test_frames", type=int, default=None,
+                        help="KITTI unlabelled testing/ frames (default: frames // 10, at least 1)")
+    parser.add_argument("--frames_per_sequence", type=int, default=10, help="Waymo frames per sequence")
+    parser.add_argument("--azimuth_steps", type=int, default=2048, help="LiDAR azimuth steps per revolution")
+    parser.add_argument("--no_dontcare", action="store_true",
+                        help="KITTI: leave far / tiny objects out instead of writing DontCare rows")
+    parser.add_argument("--create_infos", action="store_true",
+                        help="also create the info files and GT database (create_kitti_infos / create_waymo_infos)")
+    args = parser.parse_args(argv)
+    if args.frames < 1 or args.frames_per_sequence < 1 or args.azimuth_steps < 64:
+        parser.error("--frames and --frames_per_sequence must be >= 1, --azimuth_steps >= 64")
+    if args.test_frames is not None and args.test_frames < 0:
+        parser.error("--test_frames must be >= 0")
+    return args
+
+
+def create_infos(fmt: str, out: Path) -> None:
+    from ..dataset import ROOT_DIR, load_dataset_cfg
+
+    dataset_cfg = load_dataset_cfg(ROOT_DIR / DATASET_CFGS[fmt])
+    logger = common_utils.create_logger()
+    if fmt == "kitti":
+        from ..kitti.kitti_dataset import create_kitti_infos
+
+        create_kitti_infos(dataset_cfg, ["Car", "Pedestrian", "Cyclist"], out, out, workers=2, logger=logger)
+    else:
+        from ..waymo.waymo_dataset import create_waymo_infos
+
+        create_waymo_infos(dataset_cfg, ["Vehicle", "Pedestrian", "Cyclist"], out, out,
+                           processed_data_tag=waymo_writer.PROCESSED_DATA_TAG, logger=logger)
+
+
+def main(argv: Optional[List[str]] = None) -> None:
+    args = parse_args(argv)
+    out = Path(args.out).expanduser().resolve()
+    start = time.time()
+    if args.format == "kitti":
+        test_frames = args.test_frames if args.test_frames is not None else max(1, args.frames // 10)
+        kitti_writer.write_dataset(out, args.frames, test_frames, args.seed, sensor.hdl64e(args.azimuth_steps),
+                                   dontcare=not args.no_dontcare)
+    else:
+        waymo_writer.write_dataset(out, args.frames, args.seed, args.frames_per_sequence,
+                                   sensor.waymo_top(args.azimuth_steps))
+    print("simulated in %.1f s" % (time.time() - start))
+    if args.create_infos:
+        try:
+            create_infos(args.format, out)
+        except (ValueError, FileNotFoundError) as err:
+            sys.exit(f"error: {err}")
+
+
+if __name__ == "__main__":
+    main()
