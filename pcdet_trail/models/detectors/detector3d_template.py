@@ -22,11 +22,9 @@ MODULE_TOPOLOGY = [
 
 def find_sparse_conv_weight_keys(model: nn.Module) -> set:
     """`<prefix>.weight` of every sparse convolution (their layout changed across spconv versions)."""
-    return {
-        f"{name}.weight" for name, module in model.named_modules()
-        if type(module).__module__.startswith("pcdet_trail.ops.spconv")
-        and isinstance(getattr(module, "weight", None), torch.Tensor) and module.weight.dim() == 5
-    }
+    from pcdet_trail.ops.spconv import SparseConvolution
+
+    return {f"{name}.weight" for name, module in model.named_modules() if isinstance(module, SparseConvolution)}
 
 
 def convert_spconv_weight(value: torch.Tensor, target_shape: torch.Size) -> torch.Tensor:
