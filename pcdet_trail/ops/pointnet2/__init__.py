@@ -1,0 +1,1 @@
+"""PointNet++ ops (OpenPCDet `pcdet.ops.pointnet2`): padded-batch and stacked-batch variants."""

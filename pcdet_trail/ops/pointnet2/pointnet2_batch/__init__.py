@@ -1,0 +1,1 @@
+"""PointNet++ ops and modules on padded batches (B, N, ...)."""

@@ -1,0 +1,1 @@
+"""RoI point pooling (OpenPCDet `pcdet.ops.roipoint_pool3d`)."""
