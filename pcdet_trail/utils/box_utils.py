@@ -6,7 +6,7 @@ are (x, y, z, l, h, w, ry) in the rectified camera frame with (x, y, z) the bott
 from __future__ import annotations
 
 import copy
-from typing import Optional, Sequence
+from typing import Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -105,11 +105,11 @@ def boxes3d_kitti_lidar_to_fakelidar(boxes3d_lidar: np.ndarray) -> np.ndarray:
     return np.concatenate([boxes[:, 0:3], dy, dx, dz, -heading - np.pi / 2], axis=-1)
 
 
-def enlarge_box3d(boxes3d: ArrayLike, extra_width: Sequence[float] = (0, 0, 0)) -> ArrayLike:
-    """Boxes with dx, dy, dz grown by `extra_width` (same type as the input)."""
+def enlarge_box3d(boxes3d: ArrayLike, extra_width: Union[float, Sequence[float]] = (0, 0, 0)) -> ArrayLike:
+    """Boxes with dx, dy, dz grown by `extra_width` (a scalar or 3 values; same type as the input)."""
     boxes, is_numpy = common_utils.check_numpy_to_torch(boxes3d)
     large_boxes3d = boxes.clone()
-    large_boxes3d[:, 3:6] += boxes.new_tensor(list(extra_width))[None, :]
+    large_boxes3d[:, 3:6] += boxes.new_tensor(extra_width).expand(3)[None, :]
     return large_boxes3d.numpy() if is_numpy else large_boxes3d
 
 

@@ -135,9 +135,11 @@ class Calibration:
         return boxes, boxes_corner
 
     def to_info_dict(self) -> Dict[str, np.ndarray]:
-        """The 4x4 matrices stored in `kitti_infos_*.pkl` under 'calib' (facts §5.3)."""
-        p2 = np.concatenate([self.P2, np.array([[0.0, 0.0, 0.0, 1.0]], dtype=np.float32)], axis=0)
-        r0 = np.zeros((4, 4), dtype=np.float32)
+        """The 4x4 matrices stored in `kitti_infos_*.pkl` under 'calib' (facts §5.3), in OpenPCDet's dtypes:
+        P2 and Tr_velo_to_cam float64 (padded with a float64 row), R0_rect float32."""
+        bottom = np.array([[0.0, 0.0, 0.0, 1.0]])
+        p2 = np.concatenate([self.P2, bottom], axis=0)
+        r0 = np.zeros((4, 4), dtype=self.R0.dtype)
         r0[:3, :3], r0[3, 3] = self.R0, 1.0
-        v2c = np.concatenate([self.V2C, np.array([[0.0, 0.0, 0.0, 1.0]], dtype=np.float32)], axis=0)
+        v2c = np.concatenate([self.V2C, bottom], axis=0)
         return {"P2": p2, "R0_rect": r0, "Tr_velo_to_cam": v2c}

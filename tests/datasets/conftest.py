@@ -9,10 +9,11 @@ from easydict import EasyDict
 from pcdet_trail.config import cfg_from_yaml_file
 from pcdet_trail.datasets.dataset import ROOT_DIR
 from pcdet_trail.datasets.kitti.kitti_dataset import create_kitti_infos
-from pcdet_trail.datasets.synthetic import kitti_writer, waymo_writer
+from pcdet_trail.datasets.synthetic import kitti_writer, sensor, waymo_writer
 from pcdet_trail.datasets.waymo.waymo_dataset import create_waymo_infos
 
 KITTI_FRAMES, KITTI_TEST_FRAMES = 6, 2
+KITTI_DENSE_FRAMES = 8
 WAYMO_FRAMES, WAYMO_FRAMES_PER_SEQUENCE = 9, 3  # 3 sequences: 2 train, 1 val
 LOGGER = logging.getLogger("tests.datasets")  # not under "pcdet_trail", whose CLI logger stops propagation
 
@@ -42,6 +43,17 @@ def restore_project_logger():
 def kitti_root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("kitti")
     kitti_writer.write_dataset(root, KITTI_FRAMES, KITTI_TEST_FRAMES, seed=3, log=_quiet)
+    create_kitti_infos(load_cfg("kitti_dataset.yaml"), ["Car", "Pedestrian", "Cyclist"], root, root, workers=1,
+                       logger=LOGGER)
+    return root
+
+
+@pytest.fixture(scope="session")
+def kitti_dense_root(tmp_path_factory) -> Path:
+    """8 frames of dense traffic (`car_density` 3): enough moderate cars for the KITTI metric's 40 recall points."""
+    root = tmp_path_factory.mktemp("kitti_dense")
+    kitti_writer.write_dataset(root, KITTI_DENSE_FRAMES, 0, seed=1, lidar=sensor.hdl64e(1024), log=_quiet,
+                               car_density=3.0)
     create_kitti_infos(load_cfg("kitti_dataset.yaml"), ["Car", "Pedestrian", "Cyclist"], root, root, workers=1,
                        logger=LOGGER)
     return root

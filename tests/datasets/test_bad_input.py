@@ -3,7 +3,10 @@ are written atomically."""
 import logging
 import os
 import pickle
+import re
 import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -11,6 +14,7 @@ import pytest
 from pcdet_trail.datasets import KittiDataset, WaymoDataset
 from pcdet_trail.datasets import dataset as dataset_module
 from pcdet_trail.datasets.kitti import kitti_dataset, kitti_utils
+from pcdet_trail.datasets.waymo import waymo_dataset
 from pcdet_trail.utils import common_utils
 
 CLASSES = ["Car", "Pedestrian", "Cyclist"]
@@ -139,3 +143,81 @@ def test_waymo_bad_inputs(waymo_root, waymo_cfg, tmp_path, caplog):
         train = WaymoDataset(waymo_cfg, ["Vehicle"], training=True, root_path=root, logger=LOG)
     assert len(train) == 3 and "1 sequences of ImageSets/train.txt have no" in caplog.text
     assert len(dataset) == 3
+
+
+def _write_nan_point(path):
+    points = np.fromfile(path, dtype=np.float32).reshape(-1, 4)
+    points[7, 2] = np.nan
+    points.tofile(path)
+
+
+def _drop_line(path, prefix):
+    path.write_text("".join(line for line in path.read_text().splitlines(True) if not line.startswith(prefix)))
+
+
+KITTI_DEFECTS = {
+    "corrupt_bin": ("training/velodyne/000002.bin", lambda p: p.write_bytes(p.read_bytes()[:-6]),
+                    r"000002.bin: \d+ bytes is not a multiple of 16"),
+    "nan_points": ("training/velodyne/000004.bin", _write_nan_point, r"000004.bin: 1 of \d+ points have NaN/inf"),
+    "label_fields": ("training/label_2/000003.txt", lambda p: p.write_text(p.read_text() + "Car 0 0 0 1 2 3\n"),
+                     r"000003.txt:\d+: label line has 7 fields, expected 15"),
+    "missing_calib": ("training/calib/000001.txt", os.remove, r"calib file not found: .*training/calib/000001.txt"),
+    "calib_without_p2": ("training/calib/000000.txt", lambda p: _drop_line(p, "P2:"),
+                         r"calib/000000.txt: missing 'P2' line"),
+    "unknown_class": ("training/label_2/000000.txt", lambda p: p.write_text("Bus" + p.read_text()[3:]),
+                      r"000000.txt:1: unknown KITTI class 'Bus'"),
+    "missing_image": ("training/image_2/000005.png", os.remove, r"image not found: .*image_2/000005.png"),
+}
+
+
+@pytest.mark.parametrize("defect", sorted(KITTI_DEFECTS))
+def test_create_kitti_infos_cli_names_the_bad_file(kitti_copy, defect):
+    rel_path, corrupt, message = KITTI_DEFECTS[defect]
+    if defect == "unknown_class":
+        assert (kitti_copy / rel_path).read_text().startswith("Car")
+    corrupt(kitti_copy / rel_path)
+    with pytest.raises(SystemExit) as exit_info:
+        kitti_dataset.main(["create_kitti_infos", "cfgs/dataset_configs/kitti_dataset.yaml",
+                            "--data_path", str(kitti_copy), "--workers", "1"])
+    text = str(exit_info.value)
+    assert text.startswith("error: ") and "\n" not in text
+    assert re.search(message, text), text
+
+
+def test_cli_error_is_one_line_with_a_nonzero_exit_status(kitti_copy):
+    _write_nan_point(kitti_copy / "training/velodyne/000002.bin")
+    proc = subprocess.run([sys.executable, "-m", "pcdet_trail.datasets.kitti.kitti_dataset", "create_kitti_infos",
+                           "cfgs/dataset_configs/kitti_dataset.yaml", "--data_path", str(kitti_copy)],
+                          cwd=dataset_module.ROOT_DIR, capture_output=True, text=True, timeout=120)
+    errors = [line for line in proc.stderr.splitlines() if " INFO " not in line]
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    assert len(errors) == 1 and errors[0].startswith("error: point file") and "000002.bin" in errors[0], proc.stderr
+
+
+def test_truncated_info_files_are_named(kitti_copy, kitti_cfg):
+    (kitti_copy / "kitti_infos_val.pkl").write_bytes((kitti_copy / "kitti_infos_val.pkl").read_bytes()[:50])
+    with pytest.raises(ValueError, match=r"kitti_infos_val.pkl is not a readable pickle"):
+        KittiDataset(kitti_cfg, CLASSES, training=False, root_path=kitti_copy)
+    common_utils.atomic_pickle_dump({"Car": []}, kitti_copy / "kitti_infos_train.pkl")
+    with pytest.raises(ValueError, match=r"kitti_infos_train.pkl holds a dict, expected a list"):
+        KittiDataset(kitti_cfg, CLASSES, training=True, root_path=kitti_copy)
+    (kitti_copy / "kitti_dbinfos_train.pkl").write_text("garbage")
+    with pytest.raises(ValueError, match=r"kitti_dbinfos_train.pkl is not a readable pickle"):
+        KittiDataset(kitti_cfg, CLASSES, training=True, root_path=kitti_copy)
+
+
+def test_create_waymo_infos_cli_errors(waymo_root, tmp_path):
+    root = tmp_path / "waymo"
+    shutil.copytree(waymo_root, root, ignore=shutil.ignore_patterns("*gt_database*", "*dbinfos*", "*_infos_*"))
+    argv = ["create_waymo_infos", "cfgs/dataset_configs/waymo_dataset.yaml", "--data_path", str(root)]
+    waymo_dataset.main(argv)  # the clean copy works (OpenPCDet's --func/--cfg_file spelling is tested below)
+    assert (root / "waymo_processed_data_v0_5_0_infos_val.pkl").is_file()
+    seq_dir = sorted((root / "waymo_processed_data_v0_5_0").iterdir())[0]
+    points = np.load(seq_dir / "0002.npy")
+    points[3, 0] = np.inf
+    np.save(seq_dir / "0002.npy", points)
+    with pytest.raises(SystemExit, match=r"^error: point file .*0002.npy: 1 of \d+ points have NaN/inf"):
+        waymo_dataset.main(["--func", "create_waymo_infos", "--cfg_file", argv[1], "--data_path", str(root)])
+    (seq_dir / f"{seq_dir.name}.pkl").write_bytes(b"\x80\x04garbage")
+    with pytest.raises(SystemExit, match=rf"^error: info file .*{seq_dir.name}.pkl is not a readable pickle"):
+        waymo_dataset.main(argv)

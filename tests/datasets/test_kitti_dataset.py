@@ -187,3 +187,32 @@ def test_evaluation_without_labels(kitti_root, kitti_cfg):
     assert len(dataset) == 2 and dataset.root_split_path.name == "testing"
     assert "gt_boxes" not in dataset[0]
     assert dataset.evaluation([], CLASSES) == (None, {})
+
+
+def _moderate_cars(gt_annos):
+    """Valid (non-ignored) Car GT of the devkit's moderate filter (height > 25 px, occlusion <= 1, truncation <= 0.3)."""
+    return sum(int(((a["name"] == "Car") & (a["bbox"][:, 3] - a["bbox"][:, 1] > 25) & (a["occluded"] <= 1)
+                    & (a["truncated"] <= 0.3)).sum()) for a in gt_annos)
+
+
+def test_ground_truth_as_detections_scores_100_with_enough_cars(kitti_dense_root, kitti_cfg):
+    """Dense simulated traffic, detections = the loaded LiDAR GT boxes through generate_prediction_dicts
+    (LiDAR -> camera boxes, projected 2D boxes, alpha): with >= 41 valid GT the 40 recall points are all
+    reached, so moderate AP is 100; a heading flipped by pi keeps 3D AP (boxes are symmetric) but drives AOS to 0."""
+    kitti_cfg.INFO_PATH.test = ["kitti_infos_train.pkl", "kitti_infos_val.pkl"]
+    dataset, loader, _ = build_dataloader(kitti_cfg, CLASSES, batch_size=4, dist=False, root_path=kitti_dense_root,
+                                          workers=0, training=False)
+    assert len(dataset) == 8
+    assert _moderate_cars([info["annos"] for info in dataset.kitti_infos]) >= 41  # else the metric is capped
+    det_annos = _perfect_predictions(dataset, loader)
+    result_str, ap = dataset.evaluation(det_annos, CLASSES)
+    for metric in ("3d", "bev", "image", "aos"):
+        assert ap[f"Car_{metric}/moderate_R40"] > 99.9, (metric, ap[f"Car_{metric}/moderate_R40"])
+    r11 = result_str.split("Car AP@0.70, 0.70, 0.70:\n")[1].splitlines()
+    assert float(r11[2].split(":")[1].split(",")[1]) > 99.9  # "3d   AP:easy, moderate, hard" (R11)
+    flipped = []
+    for anno in det_annos:
+        anno = dict(anno, rotation_y=anno["rotation_y"] + np.pi, alpha=anno["alpha"] + np.pi)
+        flipped.append(anno)
+    _, ap_flipped = dataset.evaluation(flipped, CLASSES)
+    assert ap_flipped["Car_3d/moderate_R40"] > 99.9 and ap_flipped["Car_aos/moderate_R40"] < 0.1

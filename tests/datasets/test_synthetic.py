@@ -186,3 +186,58 @@ def test_cli_writes_and_creates_infos(tmp_path, capsys):
     with pytest.raises(SystemExit):
         sim_cli.main(["--out", str(out), "--frames", "0"])
     assert "--frames" in capsys.readouterr().err
+
+
+def _labelled_cars(seed: int, car_density: float, lidar) -> int:
+    scene, scan = kitti_writer.simulate_frame(np.random.default_rng([seed, 0, 0]), lidar, car_density)
+    labels = kitti_writer.make_labels(scene, scan, kitti_writer.calibration())
+    return sum(label.name == "Car" and label.box_cam is not None for label in labels)
+
+
+def test_car_density_packs_more_cars():
+    lidar = sensor.hdl64e(num_azimuth=1024)
+    default = [_labelled_cars(seed, 1.0, lidar) for seed in range(3)]
+    dense = [_labelled_cars(seed, 3.0, lidar) for seed in range(3)]
+    assert np.mean(dense) >= 10 and np.mean(dense) > 1.5 * np.mean(default)
+    with pytest.raises(ValueError, match="car_density"):
+        scene_lib.street_scene(np.random.default_rng(0), -1.73, 0.0, (-10.0, 10.0), car_density=0.0)
+
+
+def test_cli_waymo_end_to_end(tmp_path, capsys):
+    out = tmp_path / "waymo"
+    sim_cli.main(["--out", str(out), "--format", "waymo", "--frames", "3", "--frames_per_sequence", "1",
+                  "--azimuth_steps", "256", "--create_infos"])
+    tag = waymo_writer.PROCESSED_DATA_TAG
+    for name in (f"{tag}_infos_train.pkl", f"{tag}_infos_val.pkl", f"{tag}_waymo_dbinfos_train_sampled_1.pkl",
+                 f"{tag}_gt_database_train_sampled_1_global.npy"):
+        assert (out / name).is_file(), name
+    assert len(pickle.loads((out / f"{tag}_infos_val.pkl").read_bytes())) == 1  # 3 sequences: 2 train, 1 val
+    sim_cli.main(["--out", str(tmp_path / "one"), "--format", "waymo", "--frames", "2", "--azimuth_steps", "128"])
+    assert "ImageSets/val.txt is empty" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        sim_cli.main(["--out", str(out), "--car_density", "0"])
+    assert "--car_density" in capsys.readouterr().err
+
+
+def test_intensity_follows_incidence_and_material():
+    """Same road material: steep returns near the sensor are brighter than grazing far ones, and elongation
+    grows at grazing incidence; car glass (cabin, reflectivity 0.08) is darker than car paint on average."""
+    lidar = sensor.hdl64e(num_azimuth=1024)
+    scene, scan = kitti_writer.simulate_frame(np.random.default_rng([4, 0, 0]), lidar)
+    ground = scan.entity == raycast.GROUND_ENTITY
+    dist = np.linalg.norm(scan.points[:, :2], axis=1)
+    near, far = ground & (dist < 8), ground & (dist > 30)
+    assert near.sum() > 1000 and far.sum() > 300
+    assert scan.intensity[near].mean() > 1.5 * scan.intensity[far].mean()
+    assert scan.elongation[far].mean() > scan.elongation[near].mean()
+    cars = [k for k, obj in enumerate(scene.objects) if obj.name == "Car" and obj.reflectivity > 0.3]
+    compared = 0
+    for k in cars:
+        pts = scan.entity == k
+        z_bottom = scene.objects[k].box[2] - scene.objects[k].box[5] / 2
+        cabin = pts & (scan.points[:, 2] > z_bottom + 0.62 * scene.objects[k].box[5])
+        body = pts & (scan.points[:, 2] < z_bottom + 0.55 * scene.objects[k].box[5])
+        if cabin.sum() > 5 and body.sum() > 5:
+            assert scan.intensity[cabin].mean() < scan.intensity[body].mean()
+            compared += 1
+    assert compared >= 2

@@ -9,13 +9,13 @@ DATABASE_WITH_FAKELIDAR (must be False), USE_SHARED_MEMORY + DB_DATA_PATH (here:
 from __future__ import annotations
 
 import copy
-import pickle
 from pathlib import Path
 from typing import Collection, Dict, Hashable, List
 
 import numpy as np
 
 from ...utils import box_utils
+from ..info_io import load_pickle
 
 
 def frame_key(db_info: dict) -> Hashable:
@@ -62,8 +62,7 @@ class DataBaseSampler:
             if not path.exists():
                 raise FileNotFoundError(f"gt_sampling: DB_INFO_PATH file not found: {' nor '.join(tried)} "
                                         f"(create it with create_kitti_infos / create_waymo_infos)")
-            with open(path, "rb") as f:
-                infos = pickle.load(f)
+            infos = load_pickle(path, dict)
             for name in self.class_names:
                 db_infos[name].extend(infos.get(name, []))
         return db_infos

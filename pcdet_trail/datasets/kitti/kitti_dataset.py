@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import concurrent.futures as futures
 import copy
-import pickle
 from pathlib import Path
 from typing import List, Optional, Union
 
@@ -22,6 +21,7 @@ import numpy as np
 
 from ...utils import box_utils, calibration_kitti, common_utils, object3d_kitti
 from ..dataset import DatasetTemplate, load_dataset_cfg, resolve_data_path
+from ..info_io import load_pickle
 from ..label_ratio import apply_label_ratio
 from . import kitti_utils
 
@@ -65,8 +65,7 @@ class KittiDataset(DatasetTemplate):
                 log(f"KITTI info file not found: {info_path}" + (" (frames listed from ImageSets)" if self.unlabeled
                                                                   else " (run create_kitti_infos)"))
                 continue
-            with open(info_path, "rb") as f:
-                kitti_infos.extend(pickle.load(f))
+            kitti_infos.extend(load_pickle(info_path, list))
         if self.unlabeled:
             kitti_infos = self._unlabeled_infos(kitti_infos)
         elif self.training:
@@ -191,8 +190,7 @@ class KittiDataset(DatasetTemplate):
         database_save_path = Path(self.root_path) / ("gt_database" if split == "train" else "gt_database_%s" % split)
         db_info_save_path = Path(self.root_path) / ("kitti_dbinfos_%s.pkl" % split)
         database_save_path.mkdir(parents=True, exist_ok=True)
-        with open(info_path, "rb") as f:
-            infos = pickle.load(f)
+        infos = load_pickle(info_path, list)
         all_db_infos = {}
         for info in infos:
             sample_idx = info["point_cloud"]["lidar_idx"]

@@ -4,6 +4,12 @@
 
 then train as on real data (`--create_infos` runs create_kitti_infos / create_waymo_infos on the output;
 without it, run that command yourself with `--data_path DIR`). The same seed gives the same bytes.
+
+Defaults (KITTI): 64 beams (+2 .. -24.8 deg) at 1.73 m, 2048 azimuth steps, ~120k points per frame (~20k in
+the camera FOV), about 6 labelled cars (~4 KITTI-moderate), 1.5 pedestrians and 0.4 cyclists per frame.
+`--car_density 3` packs the lanes and parking strips: about 12 labelled cars per frame (~6 moderate, ~11 hard),
+so 4 frames hold ~50 cars, above the ~41 ground-truth boxes under which the KITTI metric's 40 recall points
+cap the AP of even perfect detections (use ~8 frames for the moderate difficulty).
 """
 from __future__ import annotations
 
@@ -30,6 +36,10 @@ def parse_args(argv: Optional[List[str]]) -> argparse.Namespace:
                         help="KITTI unlabelled testing/ frames (default: frames // 10, at least 1)")
     parser.add_argument("--frames_per_sequence", type=int, default=10, help="Waymo frames per sequence")
     parser.add_argument("--azimuth_steps", type=int, default=2048, help="LiDAR azimuth steps per revolution")
+    parser.add_argument("--car_density", type=float, default=1.0,
+                        help="traffic density: 1 = default streets (KITTI: about 6 labelled cars per frame); "
+                             "3 = packed lanes and parking strips (about 12 per frame), e.g. for overfit checks "
+                             "on few frames")
     parser.add_argument("--no_dontcare", action="store_true",
                         help="KITTI: leave far / tiny objects out instead of writing DontCare rows")
     parser.add_argument("--create_infos", action="store_true",
@@ -37,6 +47,8 @@ def parse_args(argv: Optional[List[str]]) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.frames < 1 or args.frames_per_sequence < 1 or args.azimuth_steps < 64:
         parser.error("--frames and --frames_per_sequence must be >= 1, --azimuth_steps >= 64")
+    if args.car_density <= 0:
+        parser.error("--car_density must be > 0")
     if args.test_frames is not None and args.test_frames < 0:
         parser.error("--test_frames must be >= 0")
     return args
@@ -65,10 +77,10 @@ def main(argv: Optional[List[str]] = None) -> None:
     if args.format == "kitti":
         test_frames = args.test_frames if args.test_frames is not None else max(1, args.frames // 10)
         kitti_writer.write_dataset(out, args.frames, test_frames, args.seed, sensor.hdl64e(args.azimuth_steps),
-                                   dontcare=not args.no_dontcare)
+                                   dontcare=not args.no_dontcare, car_density=args.car_density)
     else:
         waymo_writer.write_dataset(out, args.frames, args.seed, args.frames_per_sequence,
-                                   sensor.waymo_top(args.azimuth_steps))
+                                   sensor.waymo_top(args.azimuth_steps), car_density=args.car_density)
     print("simulated in %.1f s" % (time.time() - start))
     if args.create_infos:
         try:

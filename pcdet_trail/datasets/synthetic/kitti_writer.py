@@ -152,10 +152,11 @@ def render_image(scene: scene_lib.Scene, calib: Calibration) -> np.ndarray:
     return image
 
 
-def simulate_frame(rng: np.random.Generator, lidar: sensor.LidarModel) -> Tuple[scene_lib.Scene, sensor.Scan]:
+def simulate_frame(rng: np.random.Generator, lidar: sensor.LidarModel, car_density: float = 1.0
+                   ) -> Tuple[scene_lib.Scene, sensor.Scan]:
     """A KITTI-like street (objects mostly 5-40 m ahead on the road) and its scan."""
     scene = scene_lib.street_scene(rng, ground_z0=-lidar.mount_height, slope=0.008, x_range=(-60.0, 100.0),
-                                   object_x_range=(-40.0, 60.0))
+                                   object_x_range=(-40.0, 60.0), car_density=car_density)
     scene.objects = [obj for obj in scene.objects if obj.box[0] < 45.0 or rng.random() < 0.3]  # fewer far ones
     calib = calibration()
     quantize_to_label_precision(scene, calib)
@@ -164,9 +165,9 @@ def simulate_frame(rng: np.random.Generator, lidar: sensor.LidarModel) -> Tuple[
 
 
 def write_frame(root: Path, split_dir: str, frame_id: str, rng: np.random.Generator, lidar: sensor.LidarModel,
-                with_labels: bool, dontcare: bool = True) -> int:
+                with_labels: bool, dontcare: bool = True, car_density: float = 1.0) -> int:
     """Write one frame's files; returns its number of labelled (non-DontCare) objects."""
-    scene, scan = simulate_frame(rng, lidar)
+    scene, scan = simulate_frame(rng, lidar, car_density)
     calib = calibration()
     base = root / split_dir
     points = np.concatenate([scan.points, np.round(scan.intensity, 2)[:, None]], axis=1).astype(np.float32)
@@ -183,8 +184,10 @@ def write_frame(root: Path, split_dir: str, frame_id: str, rng: np.random.Genera
 
 
 def write_dataset(out: Path, num_frames: int, num_test_frames: int, seed: int,
-                  lidar: Optional[sensor.LidarModel] = None, log=print, dontcare: bool = True) -> None:
-    """`num_frames` labelled training frames (train/val split) and `num_test_frames` unlabelled test frames."""
+                  lidar: Optional[sensor.LidarModel] = None, log=print, dontcare: bool = True,
+                  car_density: float = 1.0) -> None:
+    """`num_frames` labelled training frames (train/val split) and `num_test_frames` unlabelled test frames;
+    `car_density` scales the traffic (see `scene.street_scene`)."""
     lidar = lidar or sensor.hdl64e()
     train_ids = ["%06d" % i for i in range(num_frames)]
     test_ids = ["%06d" % i for i in range(num_test_frames)]
@@ -193,7 +196,7 @@ def write_dataset(out: Path, num_frames: int, num_test_frames: int, seed: int,
         for i, frame_id in enumerate(ids):
             rng = np.random.default_rng([seed, split_code, i])
             num_objects += write_frame(out, split_dir, frame_id, rng, lidar, with_labels=split_code == 0,
-                                       dontcare=dontcare)
+                                       dontcare=dontcare, car_density=car_density)
             if (i + 1) % 20 == 0 or i + 1 == len(ids):
                 log("kitti %s: %d/%d frames" % (split_dir, i + 1, len(ids)))
     image_sets = {"train": train_ids[0::2], "val": train_ids[1::2], "test": test_ids}

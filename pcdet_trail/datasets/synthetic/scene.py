@@ -152,8 +152,9 @@ def _try_add(scene: Scene, occ: _Occupancy, rng: np.random.Generator, name: str,
 
 
 def add_lane_cars(scene: Scene, occ: _Occupancy, rng: np.random.Generator, x_range: Tuple[float, float],
-                  lane_speeds: List[float]) -> None:
-    """Cars queued along each lane with random gaps, heading along the lane (some at random yaw)."""
+                  lane_speeds: List[float], car_density: float = 1.0) -> None:
+    """Cars queued along each lane with random gaps (3-18 m, divided by `car_density`), heading along the
+    lane (some at random yaw)."""
     road = scene.road
     for k in range(road.num_lanes):
         x = x_range[0] + rng.uniform(0.0, 12.0)
@@ -164,21 +165,25 @@ def add_lane_cars(scene: Scene, occ: _Occupancy, rng: np.random.Generator, x_ran
                 yaw, speed = rng.uniform(-np.pi, np.pi), 0.0
             y = road.lane_center(k) + rng.uniform(-0.3, 0.3)
             _try_add(scene, occ, rng, "Car", x + l / 2, y, yaw, speed, (l, w, h))
-            x += l + rng.uniform(3.0, 18.0)
+            x += l + rng.uniform(3.0, 18.0) / car_density
 
 
-def add_parked_cars(scene: Scene, occ: _Occupancy, rng: np.random.Generator, x_range: Tuple[float, float]) -> None:
+def add_parked_cars(scene: Scene, occ: _Occupancy, rng: np.random.Generator, x_range: Tuple[float, float],
+                    car_density: float = 1.0) -> None:
+    """Cars in the parking strips: a slot is taken with probability 0.7 x `car_density` (at most 1), gaps
+    0.8-10 m divided by `car_density`."""
     road = scene.road
     if road.parking <= 0:
         return
+    occupied = min(1.0, 0.7 * car_density)
     for side, y_strip in ((-1, road.right_edge + road.parking / 2), (1, road.left_edge - road.parking / 2)):
         x = x_range[0] + rng.uniform(0.0, 8.0)
         while x < x_range[1]:
             l, w, h = _sample_size(rng, "Car")
-            if rng.random() < 0.7:
+            if rng.random() < occupied:
                 yaw = (0.0 if side < 0 else np.pi) + rng.normal(0.0, 0.05)
                 _try_add(scene, occ, rng, "Car", x + l / 2, y_strip + rng.uniform(-0.15, 0.15), yaw, 0.0, (l, w, h))
-            x += l + rng.uniform(0.8, 10.0)
+            x += l + rng.uniform(0.8, 10.0) / car_density
 
 
 def add_pedestrians(scene: Scene, occ: _Occupancy, rng: np.random.Generator, x_range: Tuple[float, float],
@@ -255,18 +260,26 @@ def add_statics(scene: Scene, occ: _Occupancy, rng: np.random.Generator, x_range
 
 def street_scene(rng: np.random.Generator, ground_z0: float, slope: float, x_range: Tuple[float, float],
                  lane_speeds: Optional[List[float]] = None, num_pedestrians: Tuple[int, int] = (2, 8),
-                 num_cyclists: Tuple[int, int] = (1, 4), object_x_range: Optional[Tuple[float, float]] = None
-                 ) -> Scene:
-    """A full street: statics over `x_range`, objects over `object_x_range` (default the same)."""
+                 num_cyclists: Tuple[int, int] = (1, 4), object_x_range: Optional[Tuple[float, float]] = None,
+                 car_density: float = 1.0) -> Scene:
+    """A full street: statics over `x_range`, objects over `object_x_range` (default the same).
+
+    `car_density` > 1 packs the lanes and parking strips with more cars (and always has parking strips);
+    1.0 is the default traffic, and gives the same scene for a seed as before the knob existed.
+    """
+    if car_density <= 0:
+        raise ValueError(f"car_density must be > 0, got {car_density}")
     road = random_road(rng)
+    if car_density > 1.0:  # denser traffic: the widest road, parking strips on both sides
+        road.num_lanes, road.parking = 4, 2.4
     ground = (ground_z0, float(rng.uniform(-slope, slope)), float(rng.uniform(-slope, slope)))
     scene = Scene(ground=ground, ground_reflectivity=float(rng.uniform(0.1, 0.2)), road=road)
     occ = _Occupancy()
     obj_range = object_x_range or x_range
     add_statics(scene, occ, rng, x_range)
     speeds = lane_speeds or [0.0] * road.num_lanes
-    add_lane_cars(scene, occ, rng, obj_range, speeds)
-    add_parked_cars(scene, occ, rng, obj_range)
+    add_lane_cars(scene, occ, rng, obj_range, speeds, car_density)
+    add_parked_cars(scene, occ, rng, obj_range, car_density)
     add_pedestrians(scene, occ, rng, obj_range, int(rng.integers(*num_pedestrians)))
     add_cyclists(scene, occ, rng, obj_range, int(rng.integers(*num_cyclists)))
     return scene

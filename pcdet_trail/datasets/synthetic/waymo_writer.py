@@ -30,7 +30,7 @@ def sequence_name(seed: int, index: int) -> str:
     return "segment-%08d%04d_%04d_000_%04d_000_with_camera_labels" % (seed, index, 20 * index, 20 * index + 20)
 
 
-def world_scene(rng: np.random.Generator, num_frames: int) -> tuple:
+def world_scene(rng: np.random.Generator, num_frames: int, car_density: float = 1.0) -> tuple:
     """The street of a sequence and the ego speed (the speed of lane 0)."""
     speeds = [float(rng.uniform(4.0, 12.0)) for _ in range(4)]  # per lane (at most 4 lanes)
     travel = speeds[0] * FRAME_DT * num_frames
@@ -38,7 +38,7 @@ def world_scene(rng: np.random.Generator, num_frames: int) -> tuple:
     scene = scene_lib.street_scene(np.random.default_rng(scene_rng_state), ground_z0=0.0, slope=0.0,
                                    x_range=(-95.0, 95.0 + travel), lane_speeds=speeds,
                                    num_pedestrians=(4, 14), num_cyclists=(1, 5),
-                                   object_x_range=(-75.0, 75.0 + travel))
+                                   object_x_range=(-75.0, 75.0 + travel), car_density=car_density)
     return scene, speeds[0]
 
 
@@ -57,7 +57,7 @@ def frame_scene(world: scene_lib.Scene, time_s: float, ego_x: float) -> scene_li
 
 def frame_annos(scene: scene_lib.Scene, scan: sensor.Scan, seq_name: str) -> dict:
     num = len(scene.objects)
-    boxes = np.zeros((num, 9), dtype=np.float32)
+    boxes = np.zeros((num, 9), dtype=np.float64)
     for k, obj in enumerate(scene.objects):
         boxes[k, 0:7] = obj.box
         boxes[k, 7:9] = obj.velocity
@@ -72,9 +72,9 @@ def frame_annos(scene: scene_lib.Scene, scan: sensor.Scan, seq_name: str) -> dic
 
 
 def write_sequence(root: Path, seq_name: str, num_frames: int, rng: np.random.Generator,
-                   lidar: sensor.LidarModel) -> int:
+                   lidar: sensor.LidarModel, car_density: float = 1.0) -> int:
     """Write a sequence's frames and its info pkl; returns the number of labelled objects."""
-    world, ego_speed = world_scene(rng, num_frames)
+    world, ego_speed = world_scene(rng, num_frames, car_density)
     seq_dir = root / PROCESSED_DATA_TAG / seq_name
     infos, num_objects = [], 0
     origin = np.array([0.0, 0.0, lidar.mount_height])
@@ -96,9 +96,9 @@ def write_sequence(root: Path, seq_name: str, num_frames: int, rng: np.random.Ge
 
 
 def write_dataset(out: Path, num_frames: int, seed: int, frames_per_sequence: int = 10,
-                  lidar: Optional[sensor.LidarModel] = None, log=print) -> None:
+                  lidar: Optional[sensor.LidarModel] = None, log=print, car_density: float = 1.0) -> None:
     """`num_frames` frames in sequences of `frames_per_sequence`; the last quarter of the sequences
-    (at least one when there are two or more) is the val split."""
+    (at least one when there are two or more) is the val split. `car_density` scales the traffic."""
     lidar = lidar or sensor.waymo_top()
     num_sequences = max(1, math.ceil(num_frames / frames_per_sequence))
     names: List[str] = []
@@ -106,9 +106,13 @@ def write_dataset(out: Path, num_frames: int, seed: int, frames_per_sequence: in
     for s in range(num_sequences):
         frames = min(frames_per_sequence, num_frames - s * frames_per_sequence)
         names.append(sequence_name(seed, s))
-        num_objects += write_sequence(out, names[-1], frames, np.random.default_rng([seed, 2, s]), lidar)
+        num_objects += write_sequence(out, names[-1], frames, np.random.default_rng([seed, 2, s]), lidar,
+                                      car_density)
         log("waymo: sequence %d/%d (%d frames)" % (s + 1, num_sequences, frames))
     num_val = math.ceil(num_sequences / 4) if num_sequences >= 2 else 0
+    if num_val == 0:
+        log("waymo: warning: one sequence only, so ImageSets/val.txt is empty (evaluation needs a val split: "
+            "use --frames_per_sequence %d or fewer)" % max(1, num_frames // 2))
     splits = {"train": names[:num_sequences - num_val], "val": names[num_sequences - num_val:]}
     for split, seq_names in splits.items():
         text = "".join("%s.tfrecord\n" % name for name in seq_names)

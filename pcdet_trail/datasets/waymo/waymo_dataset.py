@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import copy
 import io
-import pickle
 from pathlib import Path
 from typing import List, Optional, Union
 
@@ -22,6 +21,7 @@ import numpy as np
 
 from ...utils import box_utils, common_utils
 from ..dataset import DatasetTemplate, load_dataset_cfg, resolve_data_path
+from ..info_io import load_pickle
 from ..label_ratio import apply_label_ratio
 from . import waymo_utils
 
@@ -59,8 +59,7 @@ class WaymoDataset(DatasetTemplate):
             if not info_path.exists():
                 num_skipped += 1
                 continue
-            with open(info_path, "rb") as f:
-                waymo_infos.extend(pickle.load(f))
+            waymo_infos.extend(load_pickle(info_path, list))
         if num_skipped:
             self.logger.warning("Waymo: %d sequences of ImageSets/%s.txt have no %s/<sequence>/<sequence>.pkl; skipped"
                                 % (num_skipped, self.split, self.data_path))
@@ -192,8 +191,7 @@ class WaymoDataset(DatasetTemplate):
         db_info_save_path = save_path / ("%s_waymo_dbinfos_%s_sampled_%d.pkl" % (tag, split, sampled_interval))
         db_data_save_path = save_path / ("%s_global.npy" % stem)
         database_save_path.mkdir(parents=True, exist_ok=True)
-        with open(info_path, "rb") as f:
-            infos = pickle.load(f)
+        infos = load_pickle(info_path, list)
         all_db_infos, stacked_gt_points, offset = {}, [], 0
         for k in range(0, len(infos), sampled_interval):
             info = infos[k]

@@ -77,21 +77,24 @@ def save_points_npy(points: np.ndarray, npy_file: Path) -> None:
 def make_annos(names: np.ndarray, boxes: np.ndarray, num_points_in_gt: np.ndarray, difficulty: np.ndarray,
                obj_ids: List[str], speed_global: np.ndarray, accel_global: Optional[np.ndarray] = None
                ) -> Dict[str, np.ndarray]:
-    """The `annos` of a Waymo info; boxes (N, 9) [x, y, z, l, w, h, heading, vx, vy] in the vehicle frame."""
+    """The `annos` of a Waymo info; boxes (N, 9) [x, y, z, l, w, h, heading, vx, vy] in the vehicle frame.
+
+    dtypes as OpenPCDet's converter gives them (arrays of Python floats / ints): float64 and int64.
+    """
     num = len(names)
-    boxes = np.asarray(boxes, dtype=np.float32).reshape(num, 9)
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(num, 9)
     return {
         "name": np.asarray(names, dtype=str),
-        "difficulty": np.asarray(difficulty, dtype=np.int32),
+        "difficulty": np.asarray(difficulty, dtype=np.int64),
         "dimensions": boxes[:, 3:6].copy(),
         "location": boxes[:, 0:3].copy(),
         "heading_angles": boxes[:, 6].copy(),
         "obj_ids": np.asarray(obj_ids, dtype=str),
-        "tracking_difficulty": np.zeros(num, dtype=np.int32),
-        "num_points_in_gt": np.asarray(num_points_in_gt, dtype=np.int32),
-        "speed_global": np.asarray(speed_global, dtype=np.float32).reshape(num, 2),
-        "accel_global": (np.zeros((num, 2), dtype=np.float32) if accel_global is None
-                         else np.asarray(accel_global, dtype=np.float32).reshape(num, 2)),
+        "tracking_difficulty": np.zeros(num, dtype=np.int64),
+        "num_points_in_gt": np.asarray(num_points_in_gt, dtype=np.int64),
+        "speed_global": np.asarray(speed_global, dtype=np.float64).reshape(num, 2),
+        "accel_global": (np.zeros((num, 2)) if accel_global is None
+                         else np.asarray(accel_global, dtype=np.float64).reshape(num, 2)),
         "gt_boxes_lidar": boxes,
     }
 
