@@ -1,0 +1,104 @@
+"""BaseBEVBackbone: the 2D conv pyramid on the BEV map, upsampled and concatenated (OpenPCDet's)."""
+from typing import List, Tuple
+
+import torch
+import torch.nn as nn
+
+
+def _bn(channels: int) -> nn.BatchNorm2d:
+    return nn.BatchNorm2d(channels, eps=1e-3, momentum=0.01)
+
+
+def _level_cfg(model_cfg) -> Tuple[List[int], List[int], List[int]]:
+    """(LAYER_NUMS, LAYER_STRIDES, NUM_FILTERS), all of one length, or three empty lists."""
+    if model_cfg.get('LAYER_NUMS', None) is None:
+        return [], [], []
+    lists = [list(model_cfg[k]) for k in ('LAYER_NUMS', 'LAYER_STRIDES', 'NUM_FILTERS')]
+    if not len(lists[0]) == len(lists[1]) == len(lists[2]):
+        raise ValueError(f"BaseBEVBackbone: LAYER_NUMS, LAYER_STRIDES and NUM_FILTERS must have one length, "
+                         f"got {lists[0]}, {lists[1]}, {lists[2]}")
+    return lists[0], lists[1], lists[2]
+
+
+def _upsample_cfg(model_cfg) -> Tuple[List[float], List[int]]:
+    """(UPSAMPLE_STRIDES, NUM_UPSAMPLE_FILTERS) of one length, or two empty lists."""
+    if model_cfg.get('UPSAMPLE_STRIDES', None) is None:
+        return [], []
+    strides, filters = list(model_cfg['UPSAMPLE_STRIDES']), list(model_cfg['NUM_UPSAMPLE_FILTERS'])
+    if len(strides) != len(filters):
+        raise ValueError(f"BaseBEVBackbone: UPSAMPLE_STRIDES and NUM_UPSAMPLE_FILTERS must have one length, "
+                         f"got {strides} and {filters}")
+    if any(s <= 0 for s in strides):
+        raise ValueError(f"BaseBEVBackbone: UPSAMPLE_STRIDES must be > 0, got {strides}")
+    return strides, filters
+
+
+def _down_block(c_in: int, c_out: int, stride: int, num_layers: int) -> nn.Sequential:
+    """A strided 3x3 conv (explicit zero pad) then `num_layers` 3x3 convs, each with BN and ReLU."""
+    layers = [nn.ZeroPad2d(1), nn.Conv2d(c_in, c_out, kernel_size=3, stride=stride, padding=0, bias=False),
+              _bn(c_out), nn.ReLU()]
+    for _ in range(num_layers):
+        layers += [nn.Conv2d(c_out, c_out, kernel_size=3, padding=1, bias=False), _bn(c_out), nn.ReLU()]
+    return nn.Sequential(*layers)
+
+
+def _up_block(c_in: int, c_out: int, stride: float, use_conv_for_no_stride: bool) -> nn.Sequential:
+    """Back to the common resolution: a transposed conv for stride >= 1, a strided conv for stride < 1."""
+    if stride > 1 or (stride == 1 and not use_conv_for_no_stride):
+        k = int(stride)
+        conv = nn.ConvTranspose2d(c_in, c_out, k, stride=k, bias=False)
+    else:
+        k = int(round(1 / stride))  # stride 1/2 -> a 2x2 conv of stride 2
+        conv = nn.Conv2d(c_in, c_out, k, stride=k, bias=False)
+    return nn.Sequential(conv, _bn(c_out), nn.ReLU())
+
+
+class BaseBEVBackbone(nn.Module):
+    def __init__(self, model_cfg, input_channels: int):
+        super().__init__()
+        self.model_cfg = model_cfg
+        layer_nums, layer_strides, num_filters = _level_cfg(model_cfg)
+        upsample_strides, num_upsample_filters = _upsample_cfg(model_cfg)
+        use_conv_for_no_stride = model_cfg.get('USE_CONV_FOR_NO_STRIDE', False)
+
+        num_levels = len(layer_nums)
+        c_in_list = [input_channels, *num_filters[:-1]]
+        self.blocks = nn.ModuleList()
+        self.deblocks = nn.ModuleList()
+        for idx in range(num_levels):
+            self.blocks.append(_down_block(c_in_list[idx], num_filters[idx], layer_strides[idx], layer_nums[idx]))
+            if len(upsample_strides) > 0:
+                self.deblocks.append(_up_block(num_filters[idx], num_upsample_filters[idx], upsample_strides[idx],
+                                               use_conv_for_no_stride))
+
+        if num_upsample_filters:
+            c_in = sum(num_upsample_filters)
+        else:  # OpenPCDet reports 0 here; the output really has these channels
+            c_in = sum(num_filters) if num_filters else input_channels
+        if len(upsample_strides) > num_levels:
+            k = int(upsample_strides[-1])
+            self.deblocks.append(nn.Sequential(
+                nn.ConvTranspose2d(c_in, c_in, k, stride=k, bias=False), _bn(c_in), nn.ReLU(),
+            ))
+        self.num_bev_features = c_in
+
+    def forward(self, data_dict: dict) -> dict:
+        """
+        Args:
+            data_dict: spatial_features (B, C, H, W)
+        Returns:
+            data_dict with spatial_features_2d (B, num_bev_features, H', W'); SECOND: (B, 512, H, W)
+        """
+        x = data_dict['spatial_features']
+        ups = []
+        for i, block in enumerate(self.blocks):
+            x = block(x)  # (B, NUM_FILTERS[i], H / stride_i, W / stride_i)
+            ups.append(self.deblocks[i](x) if len(self.deblocks) > 0 else x)
+        if len(ups) > 1:
+            x = torch.cat(ups, dim=1)
+        elif len(ups) == 1:
+            x = ups[0]
+        if len(self.deblocks) > len(self.blocks):
+            x = self.deblocks[-1](x)
+        data_dict['spatial_features_2d'] = x
+        return data_dict
