@@ -4,6 +4,7 @@ from __future__ import annotations
 import logging
 import os
 import random
+import sys
 from pathlib import Path
 from typing import Any, Iterable, Tuple, Union
 
@@ -72,6 +73,21 @@ def get_voxel_centers(voxel_coords: torch.Tensor, downsample_times: Union[int, f
     return (voxel_centers + 0.5) * voxel_size_t + pc_range
 
 
+class _CurrentStderrHandler(logging.StreamHandler):
+    """Writes to whatever `sys.stderr` is at emit time, so a swapped or closed stream is never used."""
+
+    def __init__(self) -> None:
+        super().__init__(sys.stderr)
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value) -> None:
+        pass
+
+
 def create_logger(log_file: Union[str, Path, None] = None, rank: int = 0,
                   log_level: int = logging.INFO) -> logging.Logger:
     """The project logger: console on rank 0 and an optional log file, no duplicate handlers."""
@@ -82,7 +98,7 @@ def create_logger(log_file: Union[str, Path, None] = None, rank: int = 0,
         logger.removeHandler(handler)
         handler.close()
     formatter = logging.Formatter("%(asctime)s  %(levelname)5s  %(message)s")
-    console = logging.StreamHandler()
+    console = _CurrentStderrHandler()
     console.setLevel(log_level if rank == 0 else logging.ERROR)
     console.setFormatter(formatter)
     logger.addHandler(console)

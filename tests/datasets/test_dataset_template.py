@@ -55,7 +55,7 @@ def test_distributed_sampler_padding_and_merge():
 
 
 def test_registry_and_build_errors(kitti_cfg, tmp_path):
-    assert set(datasets.__all__) == {"DatasetTemplate", "KittiDataset", "WaymoDataset"}
+    assert {"DatasetTemplate", "KittiDataset", "WaymoDataset"} <= set(datasets.__all__)  # plugins may add more
     kitti_cfg.DATASET = "NuScenesDataset"
     with pytest.raises(KeyError, match="DATA_CONFIG.DATASET.*NuScenesDataset"):
         build_dataloader(kitti_cfg, ["Car"], 1, dist=False, root_path=tmp_path, workers=0)

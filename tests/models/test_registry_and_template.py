@@ -109,8 +109,9 @@ def _saved_model(tmp_path, name="m", **kw):
 def test_load_params_from_file_is_non_strict_and_logs(tmp_path, caplog):
     source, _, path = _saved_model(tmp_path, out=6)
     target = build_network(_cfg(out=5), num_class=2, dataset=_dataset())  # BEV shapes differ
-    with caplog.at_level(logging.INFO, logger="pcdet_trail"):
-        target.load_params_from_file(path, logger=logging.getLogger("pcdet_trail"), to_cpu=True)
+    logger = logging.getLogger("test_template.load")  # propagates to caplog whatever the project logger's setup
+    with caplog.at_level(logging.INFO, logger="test_template.load"):
+        target.load_params_from_file(path, logger=logger, to_cpu=True)
     assert torch.equal(target.vfe.linear.weight, source.vfe.linear.weight)
     assert "Not updated weight backbone_2d.conv.weight: (5, 8, 1, 1)" in caplog.text
     total = len(target.state_dict())
@@ -196,8 +197,8 @@ def test_old_spconv_weight_layouts_load_exactly(tmp_path, layout, caplog):
         old[key] = w.permute(1, 2, 3, 4, 0) if layout == "1.x" else w.permute(1, 2, 3, 0, 4)
     torch.save({"model_state": old}, tmp_path / "old.pth")
     target = build_network(_sparse_cfg(), num_class=2, dataset=_dataset())
-    with caplog.at_level(logging.INFO, logger="pcdet_trail"):
-        target.load_params_from_file(tmp_path / "old.pth", to_cpu=True)
+    with caplog.at_level(logging.INFO, logger="test_template.spconv"):
+        target.load_params_from_file(tmp_path / "old.pth", logger=logging.getLogger("test_template.spconv"), to_cpu=True)
     for key, val in state.items():
         assert torch.equal(target.state_dict()[key], val), key
     total = len(state)
