@@ -3,7 +3,8 @@
     python benchmarks/bench_point_ops.py [--threads 2] [--repeats 7]
 
 `run(threads)` returns rows dict(op, ours_ms, ref_name, ref_ms) (aggregated by benchmarks/bench_ops.py),
-plus ours_cpu_ms / ref_cpu_ms: the process CPU time, a steadier figure when other jobs share the cores.
+plus ours_cpu_ms / ref_cpu_ms (the process CPU time, a steadier figure when other jobs share the cores)
+and target_ms (the issue's budget for ours: FPS 100, ball query 15, rotated IoU 5, NMS 40 ms).
 "ours" is what a CPU tensor runs through the public API (numba loops, grid search, cKDTree). References:
 * "torch brute force (device path)": our own pure-torch implementation, the code CUDA tensors run,
   timed here on CPU tensors;
@@ -19,17 +20,16 @@ reference stops repeating once its runs add up to 3 s.
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
-import time
 from pathlib import Path
-from typing import Callable, Dict, List, NamedTuple, Tuple
+from typing import Dict, List, Optional
 
 import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from kitti_like import kitti_like_points  # noqa: E402
+from op_timing import Timing, timed  # noqa: E402
 
 from pcdet_trail.ops import neighbors  # noqa: E402
 from pcdet_trail.ops.iou3d_nms import iou3d_nms_utils  # noqa: E402
@@ -38,24 +38,6 @@ from pcdet_trail.ops.pointnet2 import sampling  # noqa: E402
 from pcdet_trail.ops.pointnet2.pointnet2_batch import pointnet2_utils  # noqa: E402
 
 CAR = np.array([3.9, 1.6, 1.56])
-
-
-class Timing(NamedTuple):
-    wall_ms: float  # median wall-clock time: the headline number
-    cpu_ms: float  # median CPU time of this process: less sensitive to other jobs on a shared machine
-
-
-def timed(fn: Callable[[], object], repeats: int, budget_s: float = 3.0) -> Tuple[Timing, object]:
-    """(median times of `repeats` calls after a warm-up, last result); slow references stop after budget_s."""
-    result = fn()  # warm-up / numba compile
-    wall: List[float] = []
-    cpu: List[float] = []
-    while len(wall) < repeats and (not wall or sum(wall) < budget_s * 1e3):
-        start, start_cpu = time.perf_counter(), time.process_time()
-        result = fn()
-        wall.append((time.perf_counter() - start) * 1e3)
-        cpu.append((time.process_time() - start_cpu) * 1e3)
-    return Timing(statistics.median(wall), statistics.median(cpu)), result
 
 
 def scipy_ball_query(points: np.ndarray, centres: np.ndarray, radius: float, nsample: int) -> np.ndarray:
@@ -115,10 +97,15 @@ def shapely_iou_matrix(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:
     return out
 
 
+# The issue's budgets for our time on 2 threads, KITTI-size inputs (ms).
+TARGET_MS = {"FPS": 100.0, "ball query": 15.0, "rotated IoU": 5.0, "rotated NMS": 40.0}
+
+
 def row(op: str, ours: Timing, ref_name: str, ref: Timing) -> Dict:
-    """The bench_ops.py contract (op, ours_ms, ref_name, ref_ms) plus the CPU times."""
+    """The bench_ops.py contract (op, ours_ms, ref_name, ref_ms) plus the CPU times and the target."""
+    target: Optional[float] = next((ms for name, ms in TARGET_MS.items() if op.startswith(name)), None)
     return dict(op=op, ours_ms=ours.wall_ms, ref_name=ref_name, ref_ms=ref.wall_ms,
-                ours_cpu_ms=ours.cpu_ms, ref_cpu_ms=ref.cpu_ms)
+                ours_cpu_ms=ours.cpu_ms, ref_cpu_ms=ref.cpu_ms, target_ms=target)
 
 
 def bench_sampling_and_neighbours(repeats: int) -> List[Dict]:
@@ -184,21 +171,13 @@ def run(threads: int = 2, repeats: int = 7) -> List[Dict]:
         torch.set_num_threads(previous)
 
 
-def print_table(rows: List[Dict]) -> None:
-    """Markdown table; ratio = ours / reference (below 1: ours is faster), as benchmarks/bench_ops.py."""
-    print("| op | ours ms | reference | ref ms | ours / ref | ours CPU ms | ref CPU ms |")
-    print("|---|---:|---|---:|---:|---:|---:|")
-    for r in rows:
-        print(f"| {r['op']} | {r['ours_ms']:.2f} | {r['ref_name']} | {r['ref_ms']:.2f} | "
-              f"{r['ours_ms'] / r['ref_ms']:.3f}x | {r['ours_cpu_ms']:.2f} | {r['ref_cpu_ms']:.2f} |")
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=7)
     args = parser.parse_args()
-    print_table(run(args.threads, args.repeats))
+    from bench_ops import format_table
+    print(format_table(run(args.threads, args.repeats), args.threads))
 
 
 if __name__ == "__main__":

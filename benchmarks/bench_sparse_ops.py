@@ -11,9 +11,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
-import time
 from typing import Callable, Dict, List, Optional
 
 import torch
@@ -21,6 +19,7 @@ import torch.nn as nn
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from kitti_like import KITTI_RANGE, KITTI_VOXEL, kitti_like_points  # noqa: E402
+from op_timing import Timing, timed_or_none  # noqa: E402
 
 import pcdet_trail.ops.spconv as ours  # noqa: E402
 from pcdet_trail.ops.voxel import PointToVoxel  # noqa: E402
@@ -32,22 +31,6 @@ except ImportError:  # the table then shows no reference time
     ref = RefPointToVoxel = None
 
 SPATIAL_SHAPE = [41, 1600, 1408]  # OpenPCDet's grid_size[::-1] + [1, 0, 0]
-
-
-def median_ms(fn: Callable[[], object], repeats: int, warmup: int = 2) -> Optional[float]:
-    """Median wall time in ms, or None when the call fails (spconv's CPU backward needs a CUDA torch)."""
-    try:
-        for _ in range(warmup):
-            fn()
-    except (AssertionError, RuntimeError) as err:
-        print(f"# {getattr(fn, '__name__', 'case')} failed: {str(err).splitlines()[0]}", file=sys.stderr)
-        return None
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(times)
 
 
 def kitti_voxels(seed: int = 0):
@@ -92,50 +75,57 @@ def _conv_cases(lib, features16: torch.Tensor, indices: torch.Tensor, grad: bool
     return cases
 
 
-ROWS = [  # key, label, reference label
-    ("voxel", "PointToVoxel 20k pts -> 16k voxels", "spconv PointToVoxel"),
-    ("subm_built", "SubMConv3d 16->16, rule book built", "spconv SubMConv3d"),
-    ("subm_cached", "SubMConv3d 16->16, rule book reused (indice_key)", "spconv SubMConv3d reused"),
-    ("spconv_s2", "SparseConv3d 16->32 k3 s2 p1, rule book built", "spconv SparseConv3d"),
-    ("subm_fwd_bwd", "SubMConv3d 16->16 fwd+bwd, reused", "spconv SubMConv3d fwd+bwd"),
-    ("backbone", "VoxelBackBone8x forward (12 layers)", "spconv VoxelBackBone8x"),
+ROWS = [  # key, label, reference label, issue target (max ours / spconv), None: no target
+    ("voxel", "PointToVoxel 20k pts -> 16k voxels", "spconv PointToVoxel", 2.0),
+    ("subm_built", "SubMConv3d 16->16, rule book built", "spconv SubMConv3d", 1.0),
+    ("subm_cached", "SubMConv3d 16->16, rule book reused (indice_key)", "spconv SubMConv3d reused", 1.5),
+    ("spconv_s2", "SparseConv3d 16->32 k3 s2 p1, rule book built", "spconv SparseConv3d", 1.0),
+    ("subm_fwd_bwd", "SubMConv3d 16->16 fwd+bwd, reused", "spconv SubMConv3d fwd+bwd", None),
+    ("backbone", "VoxelBackBone8x forward (12 layers)", "spconv VoxelBackBone8x", None),
 ]
 
 
-def _time_library(lib, point_cls, points, mean, indices, features16) -> Dict[str, float]:
+def _time_library(lib, point_cls, points, mean, indices, features16, grad: bool) -> Dict[str, Optional[Timing]]:
     repeats = 15
     generator = point_cls(KITTI_VOXEL, KITTI_RANGE, 4, 16000, 5)  # built once, as OpenPCDet's data processor
-    times = {"voxel": median_ms(lambda: generator(points), repeats)}
-    cases = _conv_cases(lib, features16, indices, grad=True)
+    times = {"voxel": timed_or_none(lambda: generator(points), repeats, warmup=2)}
+    cases = _conv_cases(lib, features16, indices, grad=grad)
     for key, fn in cases.items():
         if key == "subm_fwd_bwd":
-            times[key] = median_ms(fn, repeats)
-        else:
+            times[key] = timed_or_none(fn, repeats, warmup=2)
+        else:  # forward only
             with torch.no_grad():
-                times[key] = median_ms(fn, repeats)
+                times[key] = timed_or_none(fn, repeats, warmup=2)
     net = backbone8x(lib)
     x = lib.SparseConvTensor(mean, indices, SPATIAL_SHAPE, 1)
     with torch.no_grad():
-        times["backbone"] = median_ms(lambda: net(x), 5, warmup=1)
+        times["backbone"] = timed_or_none(lambda: net(x), 3, warmup=1, budget_s=2.0)
     return times
 
 
-def run(threads: int = 2) -> List[Dict[str, Optional[float]]]:
-    """Rows {op, ours_ms, ref_name, ref_ms} (ref_ms None when spconv is not installed)."""
+def run(threads: int = 2) -> List[Dict]:
+    """Rows {op, ours_ms, ref_name, ref_ms, ours_cpu_ms, ref_cpu_ms, target_ratio} (ref_ms None without spconv)."""
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
         points, mean, indices = kitti_voxels()
         features16 = torch.randn(indices.shape[0], 16, generator=torch.Generator().manual_seed(0))
-        mine = _time_library(ours, PointToVoxel, points, mean, indices, features16)
-        theirs = _time_library(ref, RefPointToVoxel, points, mean, indices, features16) if ref else {}
+        mine = _time_library(ours, PointToVoxel, points, mean, indices, features16, grad=True)
+        # spconv's CPU build has no backward without a CUDA build of torch: not attempted then
+        theirs = (_time_library(ref, RefPointToVoxel, points, mean, indices, features16, torch.cuda.is_available())
+                  if ref else {})
     finally:
         torch.set_num_threads(previous)
     rows = []
-    for key, label, ref_label in ROWS:
-        if ref and theirs.get(key) is None:
-            ref_label += " (fails on the CPU)"
-        rows.append({"op": label, "ours_ms": mine[key], "ref_name": ref_label, "ref_ms": theirs.get(key)})
+    for key, label, ref_label, target in ROWS:
+        if ref is None:
+            ref_label += " (not installed)"
+        elif theirs.get(key) is None:
+            ref_label += " (needs a CUDA build of torch)" if key == "subm_fwd_bwd" else " (failed)"
+        ref_time = theirs.get(key)
+        rows.append({"op": label, "ours_ms": mine[key].wall_ms, "ours_cpu_ms": mine[key].cpu_ms,
+                     "ref_name": ref_label, "ref_ms": ref_time.wall_ms if ref_time else None,
+                     "ref_cpu_ms": ref_time.cpu_ms if ref_time else None, "target_ratio": target})
     return rows
 
 

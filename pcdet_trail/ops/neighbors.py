@@ -22,6 +22,7 @@ from scipy.spatial import cKDTree
 
 _CHUNK_ELEMENTS = 1 << 22  # queries x points per brute-force chunk
 _KNN_EXTRA = 2  # extra tree candidates re-ranked in float32 so ties resolve like the kernels
+_TIE_MARGIN = 1e-5  # relative d^2 gap that float32 rounding cannot close (its error is ~3e-7)
 
 
 def _check_xyz(xyz: torch.Tensor, name: str) -> None:
@@ -170,11 +171,41 @@ def ball_query(points: torch.Tensor, centres: torch.Tensor, radius: float,
 
 # ----------------------------------------------------------------------------------------------- kNN
 def _rerank(cand_idx: torch.Tensor, cand_d2: torch.Tensor, k: int) -> Tuple[torch.Tensor, torch.Tensor]:
-    """Order candidates (M, K') by (d^2, index) and keep the first k."""
+    """Order candidates (M, K') by (d^2, index) and keep the first k: (d2 (M, k), idx (M, k))."""
     by_index = torch.argsort(cand_idx, dim=1, stable=True)
     cand_idx, cand_d2 = cand_idx.gather(1, by_index), cand_d2.gather(1, by_index)
     by_dist = torch.argsort(cand_d2, dim=1, stable=True)[:, :k]
     return cand_d2.gather(1, by_dist), cand_idx.gather(1, by_dist)
+
+
+def _first_k_by_distance(d2: torch.Tensor, k: int) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The k smallest entries of each row of d2 (c, N) by (d^2, index), exact with ties: (d2, idx) (c, k).
+
+    topk may return any of several points tied at the k-th distance. Rows whose (k+1)-th value is
+    larger have no such tie (the k picked are all the points up to the k-th value) and are simply
+    re-ranked; the others are resolved by `_first_k_with_ties`.
+    """
+    num_points = d2.shape[1]
+    vals, idx = torch.topk(d2, min(k + 1, num_points), dim=1, largest=False, sorted=True)
+    best_d2, best_idx = _rerank(idx[:, :k], vals[:, :k], k)
+    if num_points > k:
+        tied = torch.nonzero(vals[:, k] == vals[:, k - 1]).squeeze(1)
+        if tied.numel() > 0:
+            best_d2[tied], best_idx[tied] = _first_k_with_ties(d2[tied], k)
+    return best_d2, best_idx
+
+
+def _first_k_with_ties(d2: torch.Tensor, k: int) -> Tuple[torch.Tensor, torch.Tensor]:
+    """`_first_k_by_distance` for rows with ties at the k-th value: every point below it is taken, and
+    the tied ones fill the remaining slots in index order, as the kernels' strict `<` scan does."""
+    num_points = d2.shape[1]
+    kth = torch.topk(d2, k, dim=1, largest=False, sorted=True).values[:, -1:]  # (c, 1)
+    below, tied = d2 < kth, d2 == kth
+    room = k - below.sum(dim=1, keepdim=True)  # (c, 1) tied points that still fit
+    chosen = below | (tied & (torch.cumsum(tied, dim=1) <= room))  # exactly k per row
+    point_ids = torch.arange(num_points, device=d2.device)
+    idx = torch.topk(torch.where(chosen, point_ids, num_points), k, dim=1, largest=False, sorted=True).values
+    return _rerank(idx, d2.gather(1, idx), k)
 
 
 def _pad_knn(d2: torch.Tensor, idx: torch.Tensor, k: int) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -190,34 +221,58 @@ def _pad_knn(d2: torch.Tensor, idx: torch.Tensor, k: int) -> Tuple[torch.Tensor,
 def knn_torch(points: torch.Tensor, queries: torch.Tensor, k: int) -> Tuple[torch.Tensor, torch.Tensor]:
     """Brute-force kNN on any device: (dist2 (M, k), idx (M, k) long)."""
     num_points = points.shape[0]
-    kq = min(k + _KNN_EXTRA, num_points)
-    dist2 = queries.new_empty((queries.shape[0], min(k, num_points)))
+    width = min(k, num_points)
+    dist2 = queries.new_empty((queries.shape[0], width))
     idx = torch.empty(dist2.shape, dtype=torch.long, device=queries.device)
     columns = points.t().contiguous()  # (3, N)
     step = _chunk_rows(num_points)
-    for start in range(0, queries.shape[0] if kq > 0 else 0, step):
+    for start in range(0, queries.shape[0] if width > 0 else 0, step):
         d2 = squared_distances(queries[start:start + step], columns)
-        cand_d2, cand_idx = torch.topk(d2, kq, dim=1, largest=False)
-        dist2[start:start + step], idx[start:start + step] = _rerank(cand_idx, cand_d2, k)
+        dist2[start:start + step], idx[start:start + step] = _first_k_by_distance(d2, width)
     return _pad_knn(dist2, idx, k)
 
 
-def knn_cpu(points: torch.Tensor, queries: torch.Tensor, k: int) -> Tuple[torch.Tensor, torch.Tensor]:
-    """kNN on CPU tensors with scipy's cKDTree, re-ranked in float32: (dist2 (M, k), idx (M, k) long)."""
-    num_points = points.shape[0]
-    kq = min(k + _KNN_EXTRA, num_points)
-    if kq == 0 or queries.shape[0] == 0:
-        empty = (queries.new_empty((queries.shape[0], 0)), torch.empty((queries.shape[0], 0), dtype=torch.long))
-        return _pad_knn(*empty, k)
-    pts = points.detach().to(torch.float64).numpy()
-    _, cand = cKDTree(pts).query(queries.detach().to(torch.float64).numpy(), k=kq)
-    cand_idx = torch.from_numpy(np.asarray(cand, dtype=np.int64).reshape(queries.shape[0], kq))
-    near = points[cand_idx]  # (M, K', 3)
+def _rerank_numpy(cand_idx: np.ndarray, cand_d2: np.ndarray, k: int) -> Tuple[np.ndarray, np.ndarray]:
+    """`_rerank` in numpy, for the CPU path: small arrays, no OpenMP region to wait for on a busy core."""
+    by_index = np.argsort(cand_idx, axis=1, kind="stable")
+    cand_idx, cand_d2 = np.take_along_axis(cand_idx, by_index, 1), np.take_along_axis(cand_d2, by_index, 1)
+    by_dist = np.argsort(cand_d2, axis=1, kind="stable")[:, :k]
+    return np.take_along_axis(cand_d2, by_dist, 1), np.take_along_axis(cand_idx, by_dist, 1)
+
+
+def _candidate_d2(points: np.ndarray, queries: np.ndarray, cand_idx: np.ndarray) -> np.ndarray:
+    """d^2 (R, K') of queries (R, 3) to their candidate points cand_idx (R, K'), summed as the kernels do."""
+    near = points[cand_idx]  # (R, K', 3)
     dx = queries[:, None, 0] - near[..., 0]
     dy = queries[:, None, 1] - near[..., 1]
     dz = queries[:, None, 2] - near[..., 2]
-    dist2, idx = _rerank(cand_idx, dx * dx + dy * dy + dz * dz, k)
-    return _pad_knn(dist2, idx, k)
+    return dx * dx + dy * dy + dz * dz
+
+
+def knn_cpu(points: torch.Tensor, queries: torch.Tensor, k: int) -> Tuple[torch.Tensor, torch.Tensor]:
+    """kNN on CPU tensors with scipy's cKDTree, re-ranked in the input dtype: (dist2 (M, k), idx (M, k) long).
+
+    The tree gives the k + 2 nearest candidates (float64). A row is settled when the farthest candidate
+    lies clearly beyond the k-th re-ranked d^2 (no point outside the candidates can tie it); rows with
+    ties reaching past the candidates (points on a lattice, duplicates) are queried again with twice as
+    many candidates, so ties resolve by index exactly as in the brute-force path.
+    """
+    pts, qs = points.detach().numpy(), queries.detach().numpy()
+    num_points, num_queries = pts.shape[0], qs.shape[0]
+    width = min(k, num_points)
+    dist2 = np.empty((num_queries, width), dtype=qs.dtype)
+    idx = np.empty((num_queries, width), dtype=np.int64)
+    rows, num_cand = np.arange(num_queries), min(k + _KNN_EXTRA, num_points)
+    tree = cKDTree(pts.astype(np.float64)) if width > 0 and num_queries > 0 else None
+    while tree is not None and rows.size:
+        far, cand = tree.query(qs[rows].astype(np.float64), k=num_cand)
+        far = np.asarray(far, dtype=np.float64).reshape(rows.size, num_cand)
+        cand = np.asarray(cand, dtype=np.int64).reshape(rows.size, num_cand)
+        d2, sel = _rerank_numpy(cand, _candidate_d2(pts, qs[rows], cand), width)
+        settled = (num_cand == num_points) | (far[:, -1] ** 2 > d2[:, -1].astype(np.float64) * (1.0 + _TIE_MARGIN))
+        dist2[rows[settled]], idx[rows[settled]] = d2[settled], sel[settled]
+        rows, num_cand = rows[~settled], min(2 * num_cand, num_points)
+    return _pad_knn(torch.from_numpy(dist2), torch.from_numpy(idx), k)
 
 
 def knn(points: torch.Tensor, queries: torch.Tensor, k: int) -> Tuple[torch.Tensor, torch.Tensor]:

@@ -162,7 +162,8 @@ class PointToVoxel:
         return voxels, indices, num_points
 
     def generate_voxel_with_id(self, pc: torch.Tensor, clear_voxels: bool = True,
-                               empty_mean: bool = False) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+                               empty_mean: bool = False
+                               ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Also returns pc_voxel_id (N,) int64: each point's voxel (kept or not, if the voxel exists), else -1."""
         self._check_points(pc)
         with torch.no_grad():

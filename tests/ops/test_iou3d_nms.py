@@ -108,6 +108,71 @@ def test_iou_edge_cases():
     assert iou(base, far)[0, 0] == 0.0
 
 
+def test_rotated_touching_and_corner_contact_have_zero_iou_on_both_paths():
+    theta = 0.7
+    axis_x, axis_y = np.array([math.cos(theta), math.sin(theta)]), np.array([-math.sin(theta), math.cos(theta)])
+    base = np.array([[30.0, -12.0, 0.0, 4.0, 2.0, 1.5, theta]])
+    edge = base.copy()
+    edge[0, 0:2] += 4.0 * axis_x  # shares the edge local x = +2
+    corner = base.copy()
+    corner[0, 0:2] += 4.0 * axis_x + 2.0 * axis_y  # meets base at one corner only
+    overlap = base.copy()
+    overlap[0, 0:2] += 3.0 * axis_x  # overlaps by 1 x 2 along the heading
+    others = np.concatenate([edge, corner, overlap])
+    expected = np.array([[0.0, 0.0, 2.0 / (8.0 + 8.0 - 2.0)]])
+    np.testing.assert_allclose(iou_utils.boxes_bev_iou_cpu(base, others), expected, atol=1e-6)
+    a, b = torch.from_numpy(base), torch.from_numpy(others)
+    np.testing.assert_allclose(iou_utils.boxes_iou_bev(a, b).numpy(), expected, atol=1e-9)
+    np.testing.assert_allclose(iou_utils.pair_values_torch(a, b, IOU_BEV, paired=False).numpy(), expected, atol=1e-9)
+    np.testing.assert_allclose(shapely_iou_bev(base, others), expected, atol=1e-9)
+
+
+def test_zero_padding_boxes_overlap_nothing():
+    """OpenPCDet pads gt boxes with all-zero rows; such an empty rectangle has no intersection with anything."""
+    box = np.array([[0.5, 0.2, 0.0, 4.0, 2.0, 2.0, 0.3]])
+    padding = np.array([[0.0] * 7, [0.5, 0.2, 0.0, 0.0, 0.0, 0.0, 0.0], [0.5, 0.2, 0.0, 0.0, 1.0, 1.0, 0.0]])
+    np.testing.assert_array_equal(iou_utils.boxes_bev_intersection(box, padding), [[0.0, 0.0, 0.0]])
+    np.testing.assert_array_equal(iou_utils.boxes_bev_intersection(padding, box), [[0.0], [0.0], [0.0]])
+    a, b = torch.from_numpy(box).float(), torch.from_numpy(padding).float()
+    for mode in (IOU_BEV, IOU_3D):
+        assert iou_utils.pair_values_torch(a, b, mode, paired=False).abs().sum() == 0  # the device path
+        assert iou_utils.pair_values_torch(a.expand(3, 7), b, mode, paired=True).abs().sum() == 0
+    assert iou_utils.boxes_iou_bev(a, b).abs().sum() == 0 and iou_utils.boxes_iou3d_gpu(a, b).abs().sum() == 0
+    assert iou_utils.paired_boxes_iou3d_gpu(a.expand(3, 7).contiguous(), b).abs().sum() == 0
+    keep, _ = iou_utils.nms_gpu(torch.cat([b, a]), torch.tensor([0.9, 0.8, 0.7, 0.1]), 0.1)
+    assert keep.tolist() == [0, 1, 2, 3]
+
+
+def test_nms_heading_plus_minus_pi_is_one_box():
+    boxes = torch.tensor([[5.0, 5.0, 0.0, 3.9, 1.6, 1.5, math.pi], [5.0, 5.0, 0.0, 3.9, 1.6, 1.5, -math.pi],
+                          [5.0, 5.0, 0.0, 3.9, 1.6, 1.5, 0.0], [5.0, 5.0, 0.0, 3.9, 1.6, 1.5, math.pi / 2]])
+    scores = torch.tensor([0.5, 0.9, 0.7, 0.8])
+    keep, _ = iou_utils.nms_gpu(boxes, scores, 0.9)
+    assert keep.tolist() == [1, 3]  # +-pi and 0 describe the same rectangle; pi/2 overlaps by 1.6^2 only
+    order = torch.sort(scores, descending=True, stable=True).indices
+    assert order[iou_utils.rotated_nms_keep_device(boxes[order], 0.9)].tolist() == [1, 3]
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_two_threads_give_identical_results(seed, torch_threads):
+    rng = np.random.default_rng(seed)
+    a = torch.from_numpy(random_boxes(rng, 60)).float()
+    b = torch.from_numpy(random_boxes(rng, 50)).float()
+    boxes = torch.from_numpy(clustered_boxes(rng, 8, 16)).float()
+    scores = torch.from_numpy(rng.uniform(0, 1, len(boxes))).float()
+
+    def run():
+        return [iou_utils.boxes_iou_bev(a, b), iou_utils.boxes_iou3d_gpu(a, b),
+                iou_utils.pair_values_torch(a, b, IOU_3D, paired=False),
+                iou_utils.nms_gpu(boxes, scores, 0.5)[0], iou_utils.nms_normal_gpu(boxes, scores, 0.5)[0]]
+
+    single = run()
+    with torch_threads(2):
+        runs = [run(), run()]
+    for x, y, z in zip(single, *runs):
+        assert torch.equal(x, y) and torch.equal(y, z)
+
+
 def test_iou3d_and_aligned_variants():
     rng = np.random.default_rng(5)
     boxes_a, boxes_b = random_boxes(rng, 20), random_boxes(rng, 20)
@@ -198,8 +263,9 @@ def test_nms_pre_maxsize_and_suppression():
     boxes = torch.from_numpy(clustered_boxes(rng, 4, 10)).float()
     scores = torch.from_numpy(rng.uniform(0, 1, 40)).float()
     keep, _ = iou_utils.nms_gpu(boxes, scores, 0.3, pre_maxsize=10)
-    top10 = set(torch.topk(scores, 10).indices.tolist())
-    assert set(keep.tolist()) <= top10
+    top10 = torch.topk(scores, 10).indices  # descending scores
+    local = greedy_nms_reference(boxes[top10].double().numpy(), scores[top10].double().numpy(), 0.3)
+    assert keep.tolist() == top10[local].tolist()  # NMS over the 10 best only, indices into the input
     dup = torch.cat([boxes[:1], boxes[:1]])
     keep, _ = iou_utils.nms_gpu(dup, torch.tensor([0.2, 0.9]), 0.99)
     assert keep.tolist() == [1]  # IoU 1 > 0.99: the lower score is dropped

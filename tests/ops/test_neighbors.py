@@ -98,6 +98,42 @@ def test_knn_ties_and_padding():
         assert idx.tolist() == [[0, 0, 0]] and torch.isinf(d2).all()
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("k", [3, 8])
+def test_knn_lattice_ties_resolve_by_index(seed, k):
+    """Points on a lattice (voxel centres) tie in bulk: 8 cell corners, 6 face neighbours, 12 edge ones.
+
+    OpenPCDet's three_nn scan keeps the lowest index among equal distances; a kd-tree returns any of
+    them, so the CPU backend must widen its candidate list until the ties are settled.
+    """
+    rng = np.random.default_rng(seed)
+    lattice = np.stack(np.meshgrid(*[np.arange(7.0)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    points = torch.from_numpy((lattice[rng.permutation(len(lattice))] * 0.2 + [10.0, -20.0, 1.0]).astype(np.float32))
+    cells = rng.integers(1, 5, (300, 3)).astype(np.float64)
+    offsets = np.array([[0.5, 0.5, 0.5], [0.0, 0.0, 0.0], [0.5, 0.0, 0.0]])[rng.integers(0, 3, 300)]
+    queries = torch.from_numpy(((cells + offsets) * 0.2 + [10.0, -20.0, 1.0]).astype(np.float32))
+    duplicated = torch.cat([points, points[:40]])  # exact duplicates: d^2 ties at 0 as well
+    for pts in (points, duplicated):
+        ref_d2, ref_idx = brute_force_knn(pts.numpy(), queries.numpy(), k)
+        for backend in (neighbors.knn_cpu, neighbors.knn_torch):
+            d2, idx = backend(pts, queries, k)
+            np.testing.assert_array_equal(idx.numpy(), ref_idx)
+            np.testing.assert_array_equal(d2.numpy(), ref_d2)
+
+
+def test_knn_two_threads_and_float64(torch_threads):
+    points, queries = kitti_scale_points(4, 3000), kitti_scale_points(5, 500)
+    single = neighbors.knn(points, queries, 6)
+    with torch_threads(2):
+        runs = [neighbors.knn(points, queries, 6) for _ in range(2)] + [neighbors.ball_query(points, queries, 1.5, 16)
+                                                                        for _ in range(2)]
+    for a, b in zip(runs[0] + runs[2], single + neighbors.ball_query(points, queries, 1.5, 16)):
+        assert torch.equal(a, b)
+    assert all(torch.equal(a, b) for a, b in zip(runs[0] + runs[2], runs[1] + runs[3]))
+    d2, idx = neighbors.knn(points.double(), queries.double(), 6)  # float64 in: float64 math, same neighbours
+    assert d2.dtype == torch.float64 and torch.equal(idx, single[1])
+
+
 def test_bad_input_is_a_one_line_value_error():
     with pytest.raises(ValueError, match="points"):
         neighbors.ball_query(torch.zeros((5, 2)), torch.zeros((1, 3)), 1.0, 4)

@@ -223,6 +223,68 @@ def test_stack_three_nn_and_interpolate():
         torch.testing.assert_close(dist[rows], ref_dist[0])
 
 
+def test_stack_ops_with_an_empty_frame_in_the_middle():
+    """Frame 2 of 3 has no points: its balls are empty (all-zero rows, mask set), its 3-NN padded."""
+    frames = [random_xyz(40, 80, scale=2.0), random_xyz(41, 0), random_xyz(42, 50, scale=2.0)]
+    new_frames = [frames[0][:6] + 0.05, random_xyz(43, 4, scale=2.0), frames[2][:5] + 0.05]
+    cnt = torch.tensor([80, 0, 50], dtype=torch.int32)
+    new_cnt = torch.tensor([6, 4, 5], dtype=torch.int32)
+    xyz, new_xyz = torch.cat(frames), torch.cat(new_frames)
+    features = torch.randn(130, 2, generator=torch.Generator().manual_seed(4))
+    grouped, idx = stack_utils.QueryAndGroup(0.5, 8)(xyz, cnt, new_xyz, new_cnt, features)
+    _, empty = stack_utils.ball_query(0.5, 8, xyz, cnt, new_xyz, new_cnt)
+    assert empty.tolist() == [False] * 6 + [True] * 4 + [False] * 5
+    assert idx[6:10].abs().sum() == 0 and grouped[6:10].abs().sum() == 0
+    third = batch_utils.ball_query(0.5, 8, frames[2][None], new_frames[2][None])[0]
+    assert torch.equal(idx[10:], third)  # local indices of frame 3, unaffected by the empty frame
+    torch.testing.assert_close(grouped[10:, 3:], features[80 + third.long()].permute(0, 2, 1))
+    dist, nn_idx = stack_utils.three_nn(new_xyz, new_cnt, xyz, cnt)
+    assert torch.isinf(dist[6:10]).all() and nn_idx[6:10].tolist() == [[80, 80, 80]] * 4  # as the kernel: 0 + start
+    ref_dist, ref_idx = batch_utils.three_nn(new_frames[2][None], frames[2][None])
+    assert torch.equal(nn_idx[10:], ref_idx[0] + 80)
+    with pytest.raises(ValueError, match="no points"):
+        stack_utils.stack_farthest_point_sample(xyz, cnt, 2)
+    with pytest.raises(ValueError, match="frames"):
+        stack_utils.ball_query(0.5, 8, xyz, cnt, new_xyz, torch.tensor([6, 9], dtype=torch.int32))
+
+
+def lattice_frame(seed: int):
+    """Known points on a lattice, unknown points at cell centres / on nodes: distances tie in bulk."""
+    rng = np.random.default_rng(seed)
+    lattice = np.stack(np.meshgrid(*[np.arange(6.0)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    known = torch.from_numpy((lattice[rng.permutation(len(lattice))] * 0.1).astype(np.float32))
+    unknown = torch.from_numpy(((rng.integers(0, 5, (120, 3)) + rng.integers(0, 2, (120, 1)) * 0.5) * 0.1)
+                               .astype(np.float32))
+    return unknown, known
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_three_nn_ties_match_the_kernel_scan(seed):
+    """OpenPCDet's three_nn keeps the lowest index among equal distances (strict < in index order)."""
+    unknown, known = lattice_frame(seed)
+    d = unknown[:, None, :] - known[None, :, :]
+    d2 = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
+    ref_idx = torch.from_numpy(np.argsort(d2.numpy(), axis=1, kind="stable")[:, :3])
+    dist, idx = batch_utils.three_nn(unknown[None], known[None])
+    assert torch.equal(idx[0].long(), ref_idx)
+    torch.testing.assert_close(dist[0], torch.sqrt(d2.gather(1, ref_idx)))
+    cnt = torch.tensor([len(unknown)], dtype=torch.int32)
+    _, stack_idx = stack_utils.three_nn(unknown, cnt, known, torch.tensor([len(known)], dtype=torch.int32))
+    assert torch.equal(stack_idx.long(), ref_idx)
+
+
+def test_fps_and_ball_query_two_threads_are_identical(torch_threads):
+    xyz = random_xyz(44, 2, 2000, scale=20.0)
+    single = (batch_utils.furthest_point_sample(xyz, 128), sampling.fps_torch(xyz, 128))
+    new_xyz = xyz[:, :100] + 0.1
+    single_bq = batch_utils.ball_query(1.5, 16, xyz, new_xyz)
+    with torch_threads(2):
+        runs = [(batch_utils.furthest_point_sample(xyz, 128), sampling.fps_torch(xyz, 128),
+                 batch_utils.ball_query(1.5, 16, xyz, new_xyz)) for _ in range(2)]
+    for run in runs:
+        assert torch.equal(run[0], single[0]) and torch.equal(run[1], single[0]) and torch.equal(run[2], single_bq)
+
+
 def test_stack_gradients_float64():
     gen = torch.Generator().manual_seed(3)
     features = torch.randn(12, 3, dtype=torch.float64, generator=gen, requires_grad=True)

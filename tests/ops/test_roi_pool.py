@@ -7,6 +7,7 @@ import torch
 
 from pcdet_trail.ops.roiaware_pool3d import roiaware_pool3d_utils as roiaware
 from pcdet_trail.ops.roipoint_pool3d import roipoint_pool3d_utils as roipoint
+from pcdet_trail.utils import box_utils
 
 requires_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 
@@ -143,7 +144,7 @@ def test_roipoint_pool_batch_and_bad_input():
     boxes = torch.tensor([[[0.0, 0, 0, 3, 3, 3, 0.5]] * 3, [[1.0, 1, 0, 2, 2, 2, -0.5]] * 3])
     pooled, empty = roipoint.RoIPointPool3d(num_sampled_points=64)(points, features, boxes)
     assert pooled.shape == (2, 3, 64, 7) and not empty.any()
-    inside = roiaware.points_in_boxes_mask(points[1], roipoint.enlarge_box3d(boxes[1], 1.0))[0]
+    inside = roiaware.points_in_boxes_mask(points[1], box_utils.enlarge_box3d(boxes[1], 1.0))[0]
     first = torch.nonzero(inside).squeeze(1)[:64]
     assert len(first) == 64
     torch.testing.assert_close(pooled[1, 0, :, :3], points[1, first])

@@ -272,24 +272,84 @@ def test_indice_key_misuse_errors():
 # ----------------------------------------------------------------------------- threads, autograd
 
 
-def test_two_threads_are_bit_identical_and_exact():
+def test_two_threads_are_bit_identical_and_exact(torch_threads):
     shape = [12, 48, 48]
     x = random_tensor(3000, 16, shape=shape, seed=7)
     subm = spconv.SubMConv3d(16, 16, 3, bias=False)  # <= 512 weights per offset: fused micro-kernel
     down = spconv.SparseConv3d(16, 32, 3, 2, 1, bias=False)
     wide = spconv.SubMConv3d(16, 96, 3, bias=False)  # torch.mm path
-    previous = torch.get_num_threads()
-    torch.set_num_threads(2)
-    try:
-        with torch.no_grad():
-            runs = [(subm(x), down(x), wide(x)) for _ in range(2)]
-    finally:
-        torch.set_num_threads(previous)
+    with torch_threads(2), torch.no_grad():
+        runs = [(subm(x), down(x), wide(x)) for _ in range(2)]
     for a, b in zip(*runs):
         assert torch.equal(a.indices, b.indices) and torch.equal(a.features, b.features)
     with torch.no_grad():
         for conv, y in zip((subm, down, wide), runs[0]):
             torch.testing.assert_close(y.features, dense_at(x, conv, y.indices), atol=1e-5, rtol=1e-5)
+
+
+def test_two_threads_backward_is_bit_identical(torch_threads):
+    x = random_tensor(1500, 16, shape=[10, 40, 40], seed=11)
+    net = spconv.SparseSequential(spconv.SubMConv3d(16, 16, 3, indice_key="s"),
+                                  spconv.SparseConv3d(16, 48, 3, 2, 1, indice_key="d"),  # torch.mm path
+                                  spconv.SparseInverseConv3d(48, 8, 3, indice_key="d"))
+    weights = torch.linspace(-1, 1, 1500 * 8).view(1500, 8)
+
+    def grads():
+        features = x.features.clone().requires_grad_()
+        net.zero_grad()
+        (net(x.replace_feature(features)).features * weights).sum().backward()
+        return [features.grad] + [p.grad.clone() for p in net.parameters()]
+
+    single = grads()
+    with torch_threads(2):
+        runs = [grads(), grads()]
+    for a, b, c in zip(single, *runs):
+        assert torch.equal(a, b) and torch.equal(b, c)
+
+
+def _torch_path_only(monkeypatch) -> None:
+    """Route every layer through the rule books and compute that non-CPU devices run (CUDA's code)."""
+    monkeypatch.setattr(rulebook, "_use_numba", lambda device, backend: False)
+    monkeypatch.setattr(spconv.conv, "sparse_conv_features",
+                        lambda *args, **kwargs: sparse_conv_features(*args, **kwargs, backend="torch"))
+
+
+def _backbone_like_net() -> spconv.SparseSequential:
+    """conv_input, subm, spconv s2, conv4 padding (0, 1, 1), dilated subm, conv_out and an inverse conv."""
+    return spconv.SparseSequential(
+        spconv.SubMConv3d(3, 8, 3, bias=False, indice_key="subm1"), nn.ReLU(),
+        spconv.SparseConv3d(8, 8, 3, 2, 1, bias=True, indice_key="spconv2"),
+        spconv.SubMConv3d(8, 8, 3, dilation=2, indice_key="subm2"),
+        spconv.SparseConv3d(8, 8, 3, 2, (0, 1, 1), bias=False, indice_key="spconv4"),
+        spconv.SparseInverseConv3d(8, 6, 3, indice_key="spconv4"),
+        spconv.SparseConv3d(6, 4, (3, 1, 1), (2, 1, 1), bias=False, indice_key="spconv_down2"))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_cpu_backend_equals_torch_path_end_to_end(seed, monkeypatch):
+    """The CUDA code path, run on CPU tensors, against the numba CPU backend: same sites, same order,
+    features to rounding; over a batch of three frames of different sizes, and for an empty input."""
+    shape = [13, 21, 19]
+    parts, feats = [], []
+    for b, num in enumerate([3, 90 + 20 * seed, 41]):
+        sites = random_sites(num, shape, seed=100 * seed + b)
+        sites[:, 0] = b
+        parts.append(sites)
+        feats.append(torch.randn(num, 3, generator=torch.Generator().manual_seed(seed * 10 + b)))
+    frames = spconv.SparseConvTensor(torch.cat(feats), torch.cat(parts), shape, 3)
+    empty = spconv.SparseConvTensor(torch.zeros(0, 3), torch.zeros(0, 4, dtype=torch.int32), shape, 2)
+    torch.manual_seed(seed)
+    net = _backbone_like_net()
+    with torch.no_grad():
+        cpu = [net(frames), net(empty)]
+        _torch_path_only(monkeypatch)
+        device_path = [net(frames), net(empty)]
+    for a, b in zip(cpu, device_path):
+        assert a.spatial_shape == b.spatial_shape and torch.equal(a.indices, b.indices)
+        torch.testing.assert_close(a.features, b.features, atol=1e-5, rtol=1e-5)
+        for key in ("subm1", "spconv2", "subm2", "spconv4", "spconv_down2"):
+            assert torch.equal(a.indice_dict[key].out_indices, b.indice_dict[key].out_indices)
+    assert cpu[1].features.shape == (0, 4)
 
 
 def _layer_and_input(layer: str, dtype=torch.float64):

@@ -67,14 +67,34 @@ def test_matches_sequential_reference(seed, max_voxels, max_points):
     assert torch.equal(gen(pts)[1], coords)
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_torch_path_equals_cpu_kernel(seed):
-    pts = random_points(2000, seed, on_edges=True)
-    gen = PointToVoxel(VSIZE, RANGE, 4, 150, 2)
-    fast = gen.generate_voxel_with_id(pts)
-    torch_path = voxel_ops._voxelize_torch(pts, torch.tensor(gen.vsize), torch.tensor(gen.coors_range[:3]),
-                                           gen.grid_size, gen.max_num_voxels, gen.max_num_points_per_voxel)
-    assert_outputs_equal(fast, torch_path)
+def torch_path(gen: PointToVoxel, pts: torch.Tensor):
+    """What a CUDA tensor runs (the sort-based torch path), here on CPU tensors."""
+    return voxel_ops._voxelize_torch(pts, torch.tensor(gen.vsize), torch.tensor(gen.coors_range[:3]),
+                                     gen.grid_size, gen.max_num_voxels, gen.max_num_points_per_voxel)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("max_voxels,max_points", [(150, 2), (10_000, 5)])
+def test_torch_path_equals_cpu_kernel(seed, max_voxels, max_points):
+    pts = random_points(2000, seed, on_edges=seed != 2)
+    gen = PointToVoxel(VSIZE, RANGE, 4, max_voxels, max_points)
+    assert_outputs_equal(gen.generate_voxel_with_id(pts), torch_path(gen, pts))
+
+
+def test_one_voxel_caps_points_and_both_paths_agree():
+    gen = PointToVoxel(VSIZE, RANGE, 4, 100, 3)
+    inside_one = torch.tensor([[1.1, 0.1, 0.05, k] for k in range(6)])  # all in cell (z, y, x) = (4, 8, 2)
+    outside = torch.tensor([[-3.0, 0.0, 0.0, 9.0], [50.0, 0.0, 0.0, 9.0]])
+    pts = torch.cat([outside[:1], inside_one, outside[1:]])
+    voxels, coords, counts, point_voxel = gen.generate_voxel_with_id(pts)
+    assert coords.tolist() == [[4, 8, 2]] and counts.tolist() == [3]
+    assert voxels[0, :, 3].tolist() == [0.0, 1.0, 2.0]  # the first three in input order; later ones dropped
+    assert point_voxel.tolist() == [-1, 0, 0, 0, 0, 0, 0, -1]  # dropped points still name their voxel
+    assert_outputs_equal((voxels, coords, counts, point_voxel), torch_path(gen, pts))
+    for empty in (torch.zeros(0, 4), outside):
+        ours, dev = gen.generate_voxel_with_id(empty), torch_path(gen, empty)
+        assert ours[0].shape == (0, 3, 4) and ours[1].shape == (0, 3)
+        assert_outputs_equal(ours, dev)
 
 
 def test_grid_size_and_zyx_attributes():

@@ -119,7 +119,13 @@ INTERSECTION, IOU_BEV, IOU_3D = 0, 1, 2
 @numba.njit(cache=True, inline="always")
 def _pair_value(boxes_a: np.ndarray, i: int, boxes_b: np.ndarray, j: int, mode: int, corners_a: np.ndarray,
                 corners_b: np.ndarray, buf_in: np.ndarray, buf_out: np.ndarray) -> float:
-    """Intersection area, BEV IoU (OpenPCDet: / max(union, 1e-8)) or 3D IoU (/ max(union, 1e-6))."""
+    """Intersection area, BEV IoU (OpenPCDet: / max(union, 1e-8)) or 3D IoU (/ max(union, 1e-6)).
+
+    A box with dx <= 0 or dy <= 0 (zero padding) is an empty rectangle: clipping by its zero-length
+    edges would cut nothing away, so it is answered here.
+    """
+    if min(boxes_a[i, 3], boxes_a[i, 4], boxes_b[j, 3], boxes_b[j, 4]) <= 0.0:
+        return 0.0
     height = _height_overlap(boxes_a, i, boxes_b, j) if mode == IOU_3D else 1.0
     if height <= 0.0:
         return 0.0

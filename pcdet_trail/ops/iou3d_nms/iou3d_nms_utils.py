@@ -172,28 +172,30 @@ def _axis_aligned_nms_keep_device(boxes_sorted: torch.Tensor, thresh: float) -> 
     return torch.from_numpy(_cpu_kernels.greedy_scan_suppression(over)).to(boxes_sorted.device)
 
 
+def _greedy_nms(boxes: torch.Tensor, scores: torch.Tensor, thresh: float, pre_maxsize: Optional[int],
+                device_keep, cpu_keep) -> torch.Tensor:
+    """Sort by score, run the CPU kernel or the device path on the sorted boxes, map back to input rows."""
+    order = _score_order(boxes, scores, pre_maxsize)
+    boxes_sorted = boxes[order]
+    if boxes.device.type != "cpu":
+        keep = device_keep(boxes_sorted, thresh)
+    else:
+        keep = torch.from_numpy(cpu_keep(_kernel_boxes(boxes_sorted), float(thresh)))
+    return order[keep].contiguous()
+
+
 def nms_gpu(boxes: torch.Tensor, scores: torch.Tensor, thresh: float,
             pre_maxsize: Optional[int] = None, **kwargs) -> Tuple[torch.Tensor, None]:
     """Rotated BEV NMS: (keep, None), keep (K,) long indices into `boxes` in descending score order.
 
     A box is suppressed by a kept, higher-scored box when their BEV IoU is > thresh.
     """
-    order = _score_order(boxes, scores, pre_maxsize)
-    boxes_sorted = boxes[order]
-    if boxes.device.type != "cpu":
-        keep = rotated_nms_keep_device(boxes_sorted, thresh)
-    else:
-        keep = torch.from_numpy(_cpu_kernels.nms_rotated_sorted(_kernel_boxes(boxes_sorted), float(thresh)))
-    return order[keep].contiguous(), None
+    return _greedy_nms(boxes, scores, thresh, pre_maxsize, rotated_nms_keep_device,
+                       _cpu_kernels.nms_rotated_sorted), None
 
 
 def nms_normal_gpu(boxes: torch.Tensor, scores: torch.Tensor, thresh: float,
                    **kwargs) -> Tuple[torch.Tensor, None]:
     """Axis-aligned BEV NMS (heading ignored): (keep, None) with keep in descending score order."""
-    order = _score_order(boxes, scores, None)
-    boxes_sorted = boxes[order]
-    if boxes.device.type != "cpu":
-        keep = _axis_aligned_nms_keep_device(boxes_sorted, thresh)
-    else:
-        keep = torch.from_numpy(_cpu_kernels.nms_axis_aligned_sorted(_kernel_boxes(boxes_sorted), float(thresh)))
-    return order[keep].contiguous(), None
+    return _greedy_nms(boxes, scores, thresh, None, _axis_aligned_nms_keep_device,
+                       _cpu_kernels.nms_axis_aligned_sorted), None

@@ -70,13 +70,20 @@ def quad_intersection_area(quad_a: torch.Tensor, quad_b: torch.Tensor) -> torch.
     return _polygon_area(poly, count)
 
 
+def _has_area(boxes_bev: torch.Tensor) -> torch.Tensor:
+    """(P,) False for boxes with dx <= 0 or dy <= 0 (zero padding): empty rectangles, whose zero-length
+    edges would clip nothing away."""
+    return (boxes_bev[:, 2] > 0) & (boxes_bev[:, 3] > 0)
+
+
 def paired_intersection_area(bev_a: torch.Tensor, bev_b: torch.Tensor) -> torch.Tensor:
     """Intersection area (P,) of row-paired boxes bev_a, bev_b (P, 5) [x, y, dx, dy, heading]."""
     out = bev_a.new_zeros(bev_a.shape[0])
     radius_a = 0.5 * torch.linalg.norm(bev_a[:, 2:4], dim=1)
     radius_b = 0.5 * torch.linalg.norm(bev_b[:, 2:4], dim=1)
     dist2 = ((bev_a[:, 0:2] - bev_b[:, 0:2]) ** 2).sum(dim=1)
-    cand = torch.nonzero(dist2 < (radius_a + radius_b) ** 2).squeeze(1)  # (Q,)
+    near = (dist2 < (radius_a + radius_b) ** 2) & _has_area(bev_a) & _has_area(bev_b)
+    cand = torch.nonzero(near).squeeze(1)  # (Q,)
     for start in range(0, cand.numel(), PAIR_CHUNK):
         idx = cand[start:start + PAIR_CHUNK]
         origin = bev_a[idx, 0:2]
@@ -94,6 +101,7 @@ def intersection_matrix(bev_a: torch.Tensor, bev_b: torch.Tensor) -> torch.Tenso
     radius_b = 0.5 * torch.linalg.norm(bev_b[:, 2:4], dim=1)  # (M,)
     centre_diff = bev_a[:, None, 0:2] - bev_b[None, :, 0:2]  # (N, M, 2)
     near = (centre_diff ** 2).sum(dim=-1) < (radius_a[:, None] + radius_b[None, :]) ** 2
+    near &= _has_area(bev_a)[:, None] & _has_area(bev_b)[None, :]
     ia, ib = torch.nonzero(near, as_tuple=True)  # (Q,), (Q,)
     for start in range(0, ia.numel(), PAIR_CHUNK):
         sa, sb = ia[start:start + PAIR_CHUNK], ib[start:start + PAIR_CHUNK]

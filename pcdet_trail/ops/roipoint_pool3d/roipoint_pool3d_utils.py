@@ -11,14 +11,8 @@ from typing import Sequence, Tuple, Union
 import torch
 import torch.nn as nn
 
+from ...utils import box_utils
 from ..roiaware_pool3d.roiaware_pool3d_utils import GPU_MARGIN, points_in_boxes_mask
-
-
-def enlarge_box3d(boxes3d: torch.Tensor, extra_width: Union[float, Sequence[float]]) -> torch.Tensor:
-    """Boxes (M, 7) with dx, dy, dz grown by extra_width (a scalar or 3 values), as OpenPCDet's box_utils."""
-    large = boxes3d.clone()
-    large[:, 3:6] += boxes3d.new_tensor(extra_width).expand(3)[None, :]
-    return large
 
 
 def first_points_cyclic(mask: torch.Tensor, num_sampled_points: int) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -60,7 +54,7 @@ class RoIPointPool3d(nn.Module):
                     torch.zeros((0, num_boxes), dtype=torch.int32, device=points.device))
         pooled, flags = [], []
         for b in range(batch):  # loop over frames
-            boxes = enlarge_box3d(boxes3d[b].float(), self.pool_extra_width)
+            boxes = box_utils.enlarge_box3d(boxes3d[b].float(), self.pool_extra_width)
             mask = points_in_boxes_mask(points[b], boxes, margin=GPU_MARGIN)  # (M, N)
             idx, count = first_points_cyclic(mask, self.num_sampled_points)
             frame = torch.cat([points[b], point_features[b].to(points.dtype)], dim=1)  # (N, 3 + C)

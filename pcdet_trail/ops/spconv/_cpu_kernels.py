@@ -210,8 +210,9 @@ def subm_half_pairs(indices: torch.Tensor, spatial_shape: Sequence[int], ksize: 
     return torch.from_numpy(in_rows.copy()), torch.from_numpy(out_rows.copy()), counts.tolist()
 
 
-def conv_pairs(indices: torch.Tensor, spatial_shape: Sequence[int], out_shape: Sequence[int], ksize: Sequence[int], stride: Sequence[int],
-               padding: Sequence[int], dilation: Sequence[int]) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, List[int]]:
+def conv_pairs(indices: torch.Tensor, spatial_shape: Sequence[int], out_shape: Sequence[int], ksize: Sequence[int],
+               stride: Sequence[int], padding: Sequence[int],
+               dilation: Sequence[int]) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, List[int]]:
     coords = np.ascontiguousarray(indices.numpy(), dtype=np.int32)
     as_i64 = lambda v: np.array(list(v), dtype=np.int64)  # noqa: E731
     in_rows, out_rows, counts, out_coords = _conv_kernel(

@@ -71,7 +71,8 @@ def out_spatial_shape(spatial_shape: Sequence[int], ksize: Sequence[int], stride
              for n, k, s, p, d in zip(spatial_shape, ksize, stride, padding, dilation)]
     if min(shape) <= 0:
         raise ValueError(f"sparse conv: kernel {list(ksize)}, stride {list(stride)}, padding {list(padding)}, "
-                         f"dilation {list(dilation)} leave an empty output grid {shape} for input {list(spatial_shape)}")
+                         f"dilation {list(dilation)} leave an empty output grid {shape} for input "
+                         f"{list(spatial_shape)}")
     return shape
 
 
@@ -114,7 +115,8 @@ def _subm_half_pairs_torch(indices: torch.Tensor, spatial_shape: Sequence[int], 
 
 
 def _conv_pairs_torch(indices: torch.Tensor, out_shape: Sequence[int], ksize: Sequence[int], stride: Sequence[int],
-                      padding: Sequence[int], dilation: Sequence[int]) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, List[int]]:
+                      padding: Sequence[int],
+                      dilation: Sequence[int]) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, List[int]]:
     """All offsets' pairs and the output sites in discovery order (offset-major, then input row)."""
     device = indices.device
     coords = indices.long()  # (N, 4)

@@ -52,12 +52,15 @@ def _scatter_last(grad: torch.Tensor, idx: torch.Tensor, num_points: int) -> tor
     return out.scatter_add_(2, flat, grad.reshape(batch, channels, -1))
 
 
-class GatherOperation(Function):
-    @staticmethod
-    def forward(ctx, features: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-        """features (B, C, N), idx (B, npoint) -> (B, C, npoint)."""
+class _GatherLastDim(Function):
+    """features (B, C, N) indexed along N by idx (B, ...) -> (B, C, ...); the gradient sums back into N."""
+
+    idx_ndim, idx_layout = 2, "(B, npoint)"  # set by each subclass
+
+    @classmethod
+    def forward(cls, ctx, features: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         _check_ndim(features, 3, "features", "(B, C, N)")
-        _check_ndim(idx, 2, "idx", "(B, npoint)")
+        _check_ndim(idx, cls.idx_ndim, "idx", cls.idx_layout)
         ctx.save_for_backward(idx)
         ctx.num_points = features.shape[2]
         return _gather_last(features, idx)
@@ -66,6 +69,12 @@ class GatherOperation(Function):
     def backward(ctx, grad_out: torch.Tensor):
         (idx,) = ctx.saved_tensors
         return _scatter_last(grad_out, idx, ctx.num_points), None
+
+
+class GatherOperation(_GatherLastDim):
+    """features (B, C, N), idx (B, npoint) -> (B, C, npoint)."""
+
+    idx_ndim, idx_layout = 2, "(B, npoint)"
 
 
 gather_operation = GatherOperation.apply
@@ -123,20 +132,10 @@ class ThreeInterpolate(Function):
 three_interpolate = ThreeInterpolate.apply
 
 
-class GroupingOperation(Function):
-    @staticmethod
-    def forward(ctx, features: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-        """features (B, C, N), idx (B, npoint, nsample) -> (B, C, npoint, nsample)."""
-        _check_ndim(features, 3, "features", "(B, C, N)")
-        _check_ndim(idx, 3, "idx", "(B, npoint, nsample)")
-        ctx.save_for_backward(idx)
-        ctx.num_points = features.shape[2]
-        return _gather_last(features, idx)
+class GroupingOperation(_GatherLastDim):
+    """features (B, C, N), idx (B, npoint, nsample) -> (B, C, npoint, nsample)."""
 
-    @staticmethod
-    def backward(ctx, grad_out: torch.Tensor):
-        (idx,) = ctx.saved_tensors
-        return _scatter_last(grad_out, idx, ctx.num_points), None
+    idx_ndim, idx_layout = 3, "(B, npoint, nsample)"
 
 
 grouping_operation = GroupingOperation.apply

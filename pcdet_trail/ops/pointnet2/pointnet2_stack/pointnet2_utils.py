@@ -14,7 +14,9 @@ import torch.nn as nn
 from torch.autograd import Function
 
 from ... import neighbors
-from ..sampling import check_fps_input, fps_frame_cpu, fps_torch, furthest_point_sample_batch
+from ..pointnet2_batch.pointnet2_utils import (  # noqa: F401  (OpenPCDet exports the padded FPS here too)
+    FarthestPointSampling, farthest_point_sample, furthest_point_sample)
+from ..sampling import check_fps_input, fps_frame_cpu, fps_torch
 
 
 def _counts(batch_cnt: Union[torch.Tensor, Sequence[int]], total: int, name: str) -> List[int]:
@@ -23,6 +25,14 @@ def _counts(batch_cnt: Union[torch.Tensor, Sequence[int]], total: int, name: str
     if any(c < 0 for c in counts) or sum(counts) != total:
         raise ValueError(f"{name}: counts {counts} must be >= 0 and add up to {total} stacked rows")
     return counts
+
+
+def _paired_counts(cnt_a, total_a: int, name_a: str, cnt_b, total_b: int, name_b: str) -> Tuple[List[int], List[int]]:
+    """Per-frame counts of two stacked tensors that must describe the same frames."""
+    counts_a, counts_b = _counts(cnt_a, total_a, name_a), _counts(cnt_b, total_b, name_b)
+    if len(counts_a) != len(counts_b):
+        raise ValueError(f"{name_a} has {len(counts_a)} frames but {name_b} has {len(counts_b)}")
+    return counts_a, counts_b
 
 
 def _offsets(counts: List[int]) -> List[int]:
@@ -44,10 +54,8 @@ class BallQuery(Function):
                 new_xyz: torch.Tensor, new_xyz_batch_cnt: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """xyz (N1+N2.., 3), new_xyz (M1+M2.., 3) -> idx (M1+M2.., nsample) int32 local to each frame,
         empty_ball_mask (M1+M2..,) bool (rows of empty balls are all 0)."""
-        n_counts = _counts(xyz_batch_cnt, xyz.shape[0], "xyz_batch_cnt")
-        m_counts = _counts(new_xyz_batch_cnt, new_xyz.shape[0], "new_xyz_batch_cnt")
-        if len(n_counts) != len(m_counts):
-            raise ValueError(f"xyz_batch_cnt has {len(n_counts)} frames but new_xyz_batch_cnt has {len(m_counts)}")
+        n_counts, m_counts = _paired_counts(xyz_batch_cnt, xyz.shape[0], "xyz_batch_cnt",
+                                            new_xyz_batch_cnt, new_xyz.shape[0], "new_xyz_batch_cnt")
         idx_parts, count_parts = [], []
         for n0, n, m0, m in zip(_offsets(n_counts), n_counts, _offsets(m_counts), m_counts):  # frames
             idx, count = neighbors.ball_query(xyz[n0:n0 + n], new_xyz[m0:m0 + m], radius, nsample)
@@ -120,22 +128,6 @@ class QueryAndGroup(nn.Module):
         return grouped_features, idx
 
 
-class FarthestPointSampling(Function):
-    @staticmethod
-    def forward(ctx, xyz: torch.Tensor, npoint: int) -> torch.Tensor:
-        """xyz (B, N, 3) -> (B, npoint) int32 (the padded-batch FPS, also exported here by OpenPCDet)."""
-        idx = furthest_point_sample_batch(xyz, npoint)
-        ctx.mark_non_differentiable(idx)
-        return idx
-
-    @staticmethod
-    def backward(ctx, grad_idx=None):
-        return None, None
-
-
-farthest_point_sample = furthest_point_sample = FarthestPointSampling.apply
-
-
 class StackFarthestPointSampling(Function):
     @staticmethod
     def forward(ctx, xyz: torch.Tensor, xyz_batch_cnt: torch.Tensor,
@@ -175,10 +167,8 @@ class ThreeNN(Function):
     def forward(ctx, unknown: torch.Tensor, unknown_batch_cnt: torch.Tensor, known: torch.Tensor,
                 known_batch_cnt: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """unknown (N1+N2.., 3), known (M1+M2.., 3) -> dist (N.., 3) L2 distance, idx (N.., 3) int32 global."""
-        u_counts = _counts(unknown_batch_cnt, unknown.shape[0], "unknown_batch_cnt")
-        k_counts = _counts(known_batch_cnt, known.shape[0], "known_batch_cnt")
-        if len(u_counts) != len(k_counts):
-            raise ValueError(f"unknown_batch_cnt has {len(u_counts)} frames but known_batch_cnt has {len(k_counts)}")
+        u_counts, k_counts = _paired_counts(unknown_batch_cnt, unknown.shape[0], "unknown_batch_cnt",
+                                            known_batch_cnt, known.shape[0], "known_batch_cnt")
         dist_parts, idx_parts = [], []
         for u0, u, k0, k in zip(_offsets(u_counts), u_counts, _offsets(k_counts), k_counts):  # frames
             dist2, idx = neighbors.knn(known[k0:k0 + k], unknown[u0:u0 + u], 3)
