@@ -1,9 +1,13 @@
 """Detector registry (OpenPCDet's `__all__` dict of `MODEL.NAME` -> class) and `build_detector`."""
+from pcdet_trail.models.detectors.centerpoint import CenterPoint
 from pcdet_trail.models.detectors.detector3d_template import Detector3DTemplate
+from pcdet_trail.models.detectors.second_net import SECONDNet
 from pcdet_trail.utils.registry import lookup, make_register
 
 __all__ = {
     "Detector3DTemplate": Detector3DTemplate,
+    "SECONDNet": SECONDNet,
+    "CenterPoint": CenterPoint,
 }
 
 register = make_register(__all__, "MODEL")

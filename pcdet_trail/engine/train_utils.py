@@ -1,0 +1,384 @@
+"""The training loop (OpenPCDet's `tools/train_utils/train_utils.py`): epochs, iterations, checkpoints, resume.
+
+Faults are handled here:
+* checkpoints are written atomically (`pcdet_trail.utils.checkpoint.save_checkpoint`), so a run killed at any
+  moment leaves only complete `.pth` files, and `resume_from_latest` restarts from the newest one that loads;
+* a non-finite loss stops the run with `NonFiniteLossError` naming the iteration, or skips the batch on every
+  rank when `OPTIMIZATION.SKIP_NONFINITE_LOSS: True`.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from pathlib import Path
+from typing import Any, Callable, Dict, Iterable, List, Optional, Tuple, Union
+
+import torch
+import tqdm
+from torch.nn.utils import clip_grad_norm_
+
+from pcdet_trail.engine import dist as dist_utils
+from pcdet_trail.engine.optimization import current_lr
+from pcdet_trail.utils.checkpoint import CheckpointError, checkpoint_state, save_checkpoint
+from pcdet_trail.utils.common_utils import AverageMeter
+
+PathLike = Union[str, Path]
+EPOCH_CKPT_GLOB = "checkpoint_epoch_*.pth"
+LATEST_CKPT_NAME = "latest_model"
+
+
+class NonFiniteLossError(RuntimeError):
+    """The loss became NaN or inf; the message names the iteration and the loss terms."""
+
+
+# ----------------------------------------------------------------------------------------------------------
+# checkpoints: rotation and auto-resume
+# ----------------------------------------------------------------------------------------------------------
+def _by_mtime(paths: Iterable[PathLike]) -> List[Path]:
+    """Oldest first (mtime in ns, then name, so ties are stable)."""
+    return sorted((Path(p) for p in paths), key=lambda p: (p.stat().st_mtime_ns, p.name))
+
+
+def rotate_checkpoints(ckpt_dir: PathLike, max_ckpt_save_num: int) -> List[Path]:
+    """Delete the oldest epoch checkpoints beyond the newest `max_ckpt_save_num`; returns the deleted paths."""
+    ckpt_list = _by_mtime(Path(ckpt_dir).glob(EPOCH_CKPT_GLOB))
+    removed = ckpt_list[:max(len(ckpt_list) - max(int(max_ckpt_save_num), 1), 0)]
+    for path in removed:
+        path.unlink(missing_ok=True)
+    return removed
+
+
+def save_epoch_checkpoint(model: torch.nn.Module, optimizer: Any, ckpt_dir: PathLike, trained_epoch: int,
+                          accumulated_iter: int, max_ckpt_save_num: int) -> Path:
+    """Write `checkpoint_epoch_<trained_epoch>.pth` (atomic), then drop the oldest beyond `max_ckpt_save_num`.
+
+    OpenPCDet deletes before writing; writing first means a failed save never costs an old checkpoint.
+    """
+    state = checkpoint_state(model, optimizer, trained_epoch, accumulated_iter)
+    path = save_checkpoint(state, filename=Path(ckpt_dir) / f"checkpoint_epoch_{trained_epoch}")
+    rotate_checkpoints(ckpt_dir, max_ckpt_save_num)
+    return path
+
+
+def remove_stale_temp_files(ckpt_dir: PathLike) -> List[Path]:
+    """Delete temporary files left by a run killed while saving (`.<name>.pth.tmp<pid>`); never a .pth."""
+    ckpt_dir = Path(ckpt_dir)
+    stale = [p for p in ckpt_dir.glob(".*.pth.tmp*") if p.is_file()] if ckpt_dir.is_dir() else []
+    for path in stale:
+        path.unlink(missing_ok=True)
+    return stale
+
+
+def resume_candidates(ckpt_dir: PathLike) -> List[Path]:
+    """Every `*.pth` in `ckpt_dir`, newest first (OpenPCDet's auto-resume order)."""
+    ckpt_dir = Path(ckpt_dir)
+    return list(reversed(_by_mtime(ckpt_dir.glob("*.pth")))) if ckpt_dir.is_dir() else []
+
+
+def resume_from_latest(model: torch.nn.Module, optimizer: Any, ckpt_dir: PathLike, to_cpu: bool = False,
+                       logger: Optional[logging.Logger] = None) -> Tuple[int, int, Optional[Path]]:
+    """Load the newest checkpoint of `ckpt_dir` that loads; returns (it, epoch, path) or (0, 0, None).
+
+    A file that fails to load (corrupt, or from another cfg) is skipped with a warning naming it, and the
+    next older one is tried, as OpenPCDet does. In a distributed run rank 0's candidate list is used by every
+    rank, and all ranks must end on the same file.
+    """
+    logger = logger or logging.getLogger("pcdet_trail")
+    candidates = dist_utils.all_gather_object(resume_candidates(ckpt_dir))[0]
+    result: Tuple[int, int, Optional[Path]] = (0, 0, None)
+    for path in candidates:
+        try:
+            it, epoch = load_with_optimizer(model, optimizer, path, to_cpu=to_cpu, logger=logger)
+        except (CheckpointError, ValueError, RuntimeError, KeyError) as err:
+            reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+            logger.warning(f"auto-resume: skipping {path}: {reason}")
+            continue
+        logger.info(f"auto-resume: continuing from {path} (epoch {epoch}, iteration {it})")
+        result = (it, epoch, path)
+        break
+    chosen = {str(r) for r in dist_utils.all_gather_object(result[2])}
+    if len(chosen) > 1:
+        raise CheckpointError(f"auto-resume: the processes loaded different checkpoints ({', '.join(sorted(chosen))})")
+    return result
+
+
+def load_with_optimizer(model: torch.nn.Module, optimizer: Any, filename: PathLike, to_cpu: bool = False,
+                        logger: Optional[logging.Logger] = None, **load_kwargs: Any) -> Tuple[int, int]:
+    """`model.load_params_with_optimizer` with one-line errors naming the file; returns (it, epoch) as ints."""
+    try:
+        it, epoch = model.load_params_with_optimizer(str(filename), to_cpu=to_cpu, optimizer=optimizer, logger=logger,
+                                                     **load_kwargs)
+    except (ValueError, KeyError) as err:  # optimizer groups/params that do not fit this cfg
+        raise CheckpointError(f"checkpoint {filename}: optimizer state does not fit OPTIMIZATION of the cfg "
+                              f"({str(err).splitlines()[0] if str(err) else type(err).__name__})") from None
+    return int(it), int(epoch)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# one iteration
+# ----------------------------------------------------------------------------------------------------------
+def _loss_terms(tb_dict: Dict[str, Any]) -> Dict[str, float]:
+    """Scalar entries of a tb_dict as floats."""
+    terms = {}
+    for key, val in tb_dict.items():
+        if isinstance(val, torch.Tensor):
+            if val.numel() != 1:
+                continue
+            val = val.item()
+        if isinstance(val, (int, float)) and not isinstance(val, bool):
+            terms[key] = float(val)
+    return terms
+
+
+def _nonfinite_message(loss: torch.Tensor, terms: Dict[str, float], accumulated_iter: int, cur_epoch: int,
+                       cur_it: int, batch: Dict[str, Any]) -> str:
+    bad = [k for k, v in terms.items() if not math.isfinite(v)]
+    frames = batch.get("frame_id")
+    frames = list(frames)[:8] if frames is not None else []
+    parts = [f"non-finite loss ({loss.item()}) at iteration {accumulated_iter} (epoch {cur_epoch}, batch {cur_it})"]
+    if bad:
+        parts.append("bad terms: " + ", ".join(bad))
+    if frames:
+        parts.append("frames: " + ", ".join(map(str, frames)))
+    parts.append("set OPTIMIZATION.SKIP_NONFINITE_LOSS: True to skip such batches")
+    return "; ".join(parts)
+
+
+class AmpContext:
+    """autocast + GradScaler on CUDA when enabled; plain fp32 (scaler disabled) otherwise."""
+
+    def __init__(self, device: torch.device, use_amp: bool, init_scale: float = 2.0 ** 16):
+        self.enabled = bool(use_amp) and device.type == "cuda"
+        self.device_type = device.type
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.enabled, init_scale=init_scale)
+
+    def autocast(self):
+        return torch.autocast(device_type=self.device_type, enabled=self.enabled)
+
+
+def train_step(model: torch.nn.Module, optimizer: Any, batch: Dict[str, Any], model_func: Callable,
+               optim_cfg: Any, amp: AmpContext, accumulated_iter: int, cur_epoch: int, cur_it: int,
+               logger: logging.Logger) -> Tuple[Optional[float], Dict[str, float], Dict[str, Any]]:
+    """Forward, backward, clip, step. Returns (loss or None when the batch was skipped, terms, disp_dict)."""
+    model.train()
+    optimizer.zero_grad()
+    with amp.autocast():
+        loss, tb_dict, disp_dict = model_func(model, batch)
+    terms = _loss_terms(tb_dict)
+    finite = dist_utils.all_ranks_true(bool(torch.isfinite(loss.detach()).all()), loss.device)
+    if not finite:
+        message = _nonfinite_message(loss, terms, accumulated_iter, cur_epoch, cur_it, batch)
+        if not optim_cfg.get("SKIP_NONFINITE_LOSS", False):
+            raise NonFiniteLossError(message)
+        logger.warning(message.split("; set ")[0] + " -> batch skipped (OPTIMIZATION.SKIP_NONFINITE_LOSS)")
+        optimizer.zero_grad()
+        return None, terms, disp_dict
+    amp.scaler.scale(loss).backward()
+    amp.scaler.unscale_(optimizer)
+    grad_clip = optim_cfg.get("GRAD_NORM_CLIP", None)
+    if grad_clip is not None:
+        clip_grad_norm_(model.parameters(), float(grad_clip))
+    amp.scaler.step(optimizer)
+    amp.scaler.update()
+    return float(loss.item()), terms, disp_dict
+
+
+# ----------------------------------------------------------------------------------------------------------
+# one epoch
+# ----------------------------------------------------------------------------------------------------------
+class TrainStats:
+    """Per-iteration timings and losses of a run (rank 0); the benchmark reads the data-loading share."""
+
+    def __init__(self) -> None:
+        self.data_time, self.forward_time, self.batch_time = AverageMeter(), AverageMeter(), AverageMeter()
+        self.data_times: List[float] = []  # per iteration, seconds waited for the batch
+        self.batch_times: List[float] = []  # per iteration, seconds end to end
+        self.skipped: List[int] = []
+
+    def update(self, data_time: float, forward_time: float, batch_time: float) -> None:
+        self.data_time.update(data_time)
+        self.forward_time.update(forward_time)
+        self.batch_time.update(batch_time)
+        self.data_times.append(data_time)
+        self.batch_times.append(batch_time)
+
+    @property
+    def data_share(self) -> float:
+        return self.data_time.sum / self.batch_time.sum if self.batch_time.sum > 0 else 0.0
+
+
+def _format_eta(seconds: float) -> str:
+    return tqdm.tqdm.format_interval(max(seconds, 0.0))
+
+
+class EpochReporter:
+    """Rank 0's view of an epoch: tqdm bars, interval log lines (speed, ETA, loss terms), TensorBoard scalars,
+    and the time-based `latest_model.pth`."""
+
+    def __init__(self, stats: TrainStats, total_it: int, start_it: int, cur_epoch: int, total_epochs: int,
+                 tbar: Optional[tqdm.tqdm], tb_log: Any, logger: logging.Logger, leave_pbar: bool,
+                 use_logger_to_record: bool, logger_iter_interval: int, show_gpu_stat: bool):
+        self.stats, self.total_it, self.start_it = stats, total_it, start_it
+        self.cur_epoch, self.total_epochs = cur_epoch, total_epochs
+        self.tbar, self.tb_log, self.logger = tbar, tb_log, logger
+        self.use_logger, self.show_gpu_stat = use_logger_to_record, show_gpu_stat
+        self.interval = max(int(logger_iter_interval), 1)
+        self.pbar = tqdm.tqdm(total=total_it, initial=start_it, leave=leave_pbar, desc="train", dynamic_ncols=True)
+        self.epoch_start = time.time()
+        self.latest_saves = 1
+
+    def report(self, cur_it: int, accumulated_iter: int, loss: Optional[float], lr: float, terms: Dict[str, float],
+               disp_dict: Dict[str, Any], batch_size: Any, device: torch.device) -> None:
+        s = self.stats
+        disp = {**disp_dict, "loss": "skipped" if loss is None else f"{loss:.4g}", "lr": f"{lr:.3g}",
+                "d_time": f"{s.data_time.val:.2f}({s.data_time.avg:.2f})",
+                "f_time": f"{s.forward_time.val:.2f}({s.forward_time.avg:.2f})",
+                "b_time": f"{s.batch_time.val:.2f}({s.batch_time.avg:.2f})"}
+        self.pbar.update()
+        self.pbar.set_postfix(dict(total_it=accumulated_iter, loss=disp["loss"]))
+        if self.tbar is not None:
+            self.tbar.set_postfix({k: v for k, v in disp.items() if k in ("loss", "lr", "d_time", "b_time")})
+        if self.use_logger and (accumulated_iter % self.interval == 0 or cur_it == self.start_it
+                                or cur_it + 1 == self.total_it):
+            self._log_line(cur_it, accumulated_iter, {**disp, **{k: f"{v:.4g}" for k, v in terms.items()}},
+                           batch_size, device)
+        if self.tb_log is not None:
+            self.tb_log.add_scalar("meta_data/learning_rate", lr, accumulated_iter)
+            if loss is not None:
+                self.tb_log.add_scalar("train/loss", loss, accumulated_iter)
+                for key, val in terms.items():
+                    self.tb_log.add_scalar("train/" + key, val, accumulated_iter)
+
+    def _log_line(self, cur_it: int, accumulated_iter: int, disp: Dict[str, Any], batch_size: Any,
+                  device: torch.device) -> None:
+        sec_per_it = self.stats.batch_time.avg
+        remaining_epoch = sec_per_it * (self.total_it - cur_it - 1)
+        remaining_all = sec_per_it * ((self.total_epochs - self.cur_epoch) * self.total_it - cur_it - 1)
+        disp_str = ", ".join(f"{k}={v}" for k, v in disp.items() if k != "lr")
+        self.logger.info(
+            f"epoch: {self.cur_epoch}/{self.total_epochs}, acc_iter={accumulated_iter}, "
+            f"cur_iter={cur_it}/{self.total_it}, batch_size={batch_size}, {1.0 / max(sec_per_it, 1e-9):.2f} it/s, "
+            f"ETA(epoch) {_format_eta(remaining_epoch)}, ETA(all) {_format_eta(remaining_all)}, {disp_str}, "
+            f"lr={disp.get('lr')}")
+        if self.show_gpu_stat and device.type == "cuda":
+            self.logger.info(f"cuda memory: {torch.cuda.max_memory_allocated(device) / 2 ** 20:.0f} MiB max allocated")
+
+    def latest_due(self, ckpt_save_time_interval: float) -> bool:
+        """True once per `ckpt_save_time_interval` seconds of this epoch."""
+        if (time.time() - self.epoch_start) // ckpt_save_time_interval >= self.latest_saves:
+            self.latest_saves += 1
+            return True
+        return False
+
+    def close(self) -> None:
+        self.pbar.close()
+
+
+def _next_batch(dataloader_iter: Any, train_loader: Iterable) -> Tuple[Any, Dict[str, Any]]:
+    """(iterator, batch); a new iterator when the old one is exhausted."""
+    try:
+        return dataloader_iter, next(dataloader_iter)
+    except StopIteration:
+        dataloader_iter = iter(train_loader)
+        return dataloader_iter, next(dataloader_iter)
+
+
+def train_one_epoch(model: torch.nn.Module, optimizer: Any, train_loader: Iterable, model_func: Callable,
+                    lr_scheduler: Any, accumulated_iter: int, optim_cfg: Any, rank: int, tbar: Optional[tqdm.tqdm],
+                    total_it_each_epoch: int, dataloader_iter: Optional[Any] = None, tb_log: Any = None,
+                    leave_pbar: bool = False, use_logger_to_record: bool = False,
+                    logger: Optional[logging.Logger] = None, logger_iter_interval: int = 50,
+                    cur_epoch: int = 0, total_epochs: int = 1, ckpt_save_dir: Optional[PathLike] = None,
+                    ckpt_save_time_interval: float = 300, show_gpu_stat: bool = False, use_amp: bool = False,
+                    stats: Optional[TrainStats] = None) -> int:
+    """Run the iterations left in this epoch; returns the new `accumulated_iter` (OpenPCDet's signature).
+
+    Resuming mid-epoch (from `latest_model.pth`) continues at `accumulated_iter % total_it_each_epoch`.
+    """
+    logger = logger or logging.getLogger("pcdet_trail")
+    device = next(dist_utils.unwrap_model(model).parameters()).device
+    amp = AmpContext(device, use_amp, optim_cfg.get("LOSS_SCALE_FP16", 2.0 ** 16))
+    if dataloader_iter is None or total_it_each_epoch == len(train_loader):
+        dataloader_iter = iter(train_loader)
+    stats = stats if stats is not None else TrainStats()
+    start_it = accumulated_iter % total_it_each_epoch
+    reporter = None
+    if rank == 0:
+        reporter = EpochReporter(stats, total_it_each_epoch, start_it, cur_epoch, total_epochs, tbar, tb_log, logger,
+                                 leave_pbar, use_logger_to_record, logger_iter_interval, show_gpu_stat)
+    end = time.time()
+    for cur_it in range(start_it, total_it_each_epoch):
+        dataloader_iter, batch = _next_batch(dataloader_iter, train_loader)
+        data_timer = time.time()
+        lr_scheduler.step(accumulated_iter)
+        cur_lr = current_lr(optimizer)
+        loss, terms, disp_dict = train_step(model, optimizer, batch, model_func, optim_cfg, amp, accumulated_iter,
+                                            cur_epoch, cur_it, logger)
+        if loss is None:
+            stats.skipped.append(accumulated_iter)
+        accumulated_iter += 1
+        now = time.time()
+        timings = dist_utils.average_reduce_values([data_timer - end, now - data_timer, now - end], device)
+        end = now
+        if reporter is None:
+            continue
+        stats.update(*timings)
+        reporter.report(cur_it, accumulated_iter, loss, cur_lr, terms, disp_dict, batch.get("batch_size"), device)
+        if ckpt_save_dir is not None and reporter.latest_due(ckpt_save_time_interval):
+            path = save_checkpoint(checkpoint_state(model, optimizer, cur_epoch, accumulated_iter),
+                                   filename=Path(ckpt_save_dir) / LATEST_CKPT_NAME)
+            logger.info(f"Save latest model to {path}")
+    if reporter is not None:
+        reporter.close()
+    return accumulated_iter
+
+
+# ----------------------------------------------------------------------------------------------------------
+# all epochs
+# ----------------------------------------------------------------------------------------------------------
+def train_model(model: torch.nn.Module, optimizer: Any, train_loader: Any, model_func: Callable, lr_scheduler: Any,
+                optim_cfg: Any, start_epoch: int, total_epochs: int, start_iter: int, rank: int, tb_log: Any,
+                ckpt_save_dir: PathLike, train_sampler: Any = None, lr_warmup_scheduler: Any = None,
+                ckpt_save_interval: int = 1, max_ckpt_save_num: int = 50, merge_all_iters_to_one_epoch: bool = False,
+                use_amp: bool = False, use_logger_to_record: bool = False, logger: Optional[logging.Logger] = None,
+                logger_iter_interval: int = 50, ckpt_save_time_interval: float = 300, show_gpu_stat: bool = False,
+                stats: Optional[TrainStats] = None) -> int:
+    """Train epochs `start_epoch .. total_epochs-1`; rank 0 saves `checkpoint_epoch_<n>.pth` every
+    `ckpt_save_interval` epochs, keeping `max_ckpt_save_num`. Returns the final `accumulated_iter`."""
+    logger = logger or logging.getLogger("pcdet_trail")
+    ckpt_save_dir = Path(ckpt_save_dir)
+    accumulated_iter = int(start_iter)
+    total_it_each_epoch = len(train_loader)
+    if merge_all_iters_to_one_epoch:
+        if not hasattr(train_loader.dataset, "merge_all_iters_to_one_epoch"):
+            raise ValueError("--merge_all_iters_to_one_epoch: the dataset has no merge_all_iters_to_one_epoch()")
+        train_loader.dataset.merge_all_iters_to_one_epoch(merge=True, epochs=total_epochs)
+        total_it_each_epoch = len(train_loader) // max(total_epochs, 1)
+    if total_it_each_epoch == 0:
+        raise ValueError("the training dataloader is empty (0 iterations per epoch): "
+                         "check DATA_CONFIG and --batch_size")
+    dataloader_iter = iter(train_loader) if merge_all_iters_to_one_epoch else None
+    with tqdm.trange(start_epoch, total_epochs, desc="epochs", dynamic_ncols=True, leave=(rank == 0),
+                     disable=(rank != 0)) as tbar:
+        for cur_epoch in tbar:
+            if train_sampler is not None and hasattr(train_sampler, "set_epoch"):
+                train_sampler.set_epoch(cur_epoch)
+            warming_up = lr_warmup_scheduler is not None and cur_epoch < optim_cfg.get("WARMUP_EPOCH", 0)
+            accumulated_iter = train_one_epoch(
+                model, optimizer, train_loader, model_func,
+                lr_scheduler=lr_warmup_scheduler if warming_up else lr_scheduler,
+                accumulated_iter=accumulated_iter, optim_cfg=optim_cfg, rank=rank, tbar=tbar, tb_log=tb_log,
+                leave_pbar=(cur_epoch + 1 == total_epochs), total_it_each_epoch=total_it_each_epoch,
+                dataloader_iter=dataloader_iter, cur_epoch=cur_epoch, total_epochs=total_epochs,
+                use_logger_to_record=use_logger_to_record, logger=logger, logger_iter_interval=logger_iter_interval,
+                ckpt_save_dir=ckpt_save_dir, ckpt_save_time_interval=ckpt_save_time_interval,
+                show_gpu_stat=show_gpu_stat, use_amp=use_amp, stats=stats)
+            trained_epoch = cur_epoch + 1
+            if trained_epoch % ckpt_save_interval == 0 and rank == 0:
+                path = save_epoch_checkpoint(model, optimizer, ckpt_save_dir, trained_epoch, accumulated_iter,
+                                             max_ckpt_save_num)
+                logger.info(f"Save checkpoint of epoch {trained_epoch} (iteration {accumulated_iter}) to {path}")
+            if tb_log is not None and hasattr(tb_log, "flush"):
+                tb_log.flush()
+    return accumulated_iter

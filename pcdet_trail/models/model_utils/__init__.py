@@ -1,0 +1,1 @@
+"""Helpers shared by heads and detectors: NMS wrappers, CenterNet utilities, post-processing."""
