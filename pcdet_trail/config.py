@@ -20,6 +20,14 @@ BASE_KEY = "_BASE_CONFIG_"
 ROOT_DIR = (Path(__file__).resolve().parent / "..").resolve()
 
 
+# Keys of this project that OpenPCDet's cfg files lack; `--set` may add them (value type from the template).
+OPTIONAL_KEYS = {
+    "DATA_CONFIG.LABEL_RATIO": 1.0,
+    "DATA_CONFIG.LABEL_RATIO_SEED": 0,
+    "DATA_CONFIG.UNLABELED": False,
+}
+
+
 class ConfigError(ValueError):
     """A config file or override that cannot be used; the message names the file or key."""
 
@@ -143,7 +151,8 @@ def _set_list_from_string(raw: str, template: list, key: str) -> list:
 
 
 def cfg_from_list(cfg_list: Sequence[str], config: EasyDict) -> EasyDict:
-    """Apply `KEY.SUB VALUE` pairs (OpenPCDet's `--set`): keys must exist and types must match."""
+    """Apply `KEY.SUB VALUE` pairs (OpenPCDet's `--set`): keys must exist (or be in OPTIONAL_KEYS) and
+    types must match."""
     if len(cfg_list) % 2 != 0:
         raise ConfigError(f"--set expects KEY VALUE pairs, got an odd number of items: {list(cfg_list)}")
     for key, raw in zip(cfg_list[0::2], cfg_list[1::2]):
@@ -154,6 +163,9 @@ def cfg_from_list(cfg_list: Sequence[str], config: EasyDict) -> EasyDict:
                 raise ConfigError(f"--set {key}: unknown key '{'.'.join(parts[:depth + 1])}'")
             node = node[part]
         leaf = parts[-1]
+        if isinstance(node, dict) and leaf not in node and key in OPTIONAL_KEYS:
+            node[leaf] = _cast_like(raw, OPTIONAL_KEYS[key], key)
+            continue
         if not isinstance(node, dict) or leaf not in node:
             known = ", ".join(map(str, node)) if isinstance(node, dict) else "none"
             raise ConfigError(f"--set {key}: unknown key '{key}' (known at that level: {known})")

@@ -127,3 +127,14 @@ def test_runtime_keys_and_log(caplog):
     with caplog.at_level(logging.INFO, logger="test_cfg_log"):
         log_config_to_file(EasyDict(A=1, B={"C": [1, 2]}), logger=logger)
     assert "cfg.A: 1" in caplog.text and "----------- B -----------" in caplog.text and "cfg.B.C: [1, 2]" in caplog.text
+
+
+def test_set_may_add_the_label_ratio_keys_only():
+    c = _second()
+    cfg_from_list(["DATA_CONFIG.LABEL_RATIO", "0.2", "DATA_CONFIG.LABEL_RATIO_SEED", "3",
+                   "DATA_CONFIG.UNLABELED", "True"], c)
+    assert c.DATA_CONFIG.LABEL_RATIO == 0.2 and c.DATA_CONFIG.LABEL_RATIO_SEED == 3 and c.DATA_CONFIG.UNLABELED is True
+    with pytest.raises(ConfigError, match="expected float"):
+        cfg_from_list(["DATA_CONFIG.LABEL_RATIO", "all"], _second())
+    with pytest.raises(ConfigError, match="unknown key 'DATA_CONFIG.LABEL_RATIOS'"):
+        cfg_from_list(["DATA_CONFIG.LABEL_RATIOS", "0.2"], _second())

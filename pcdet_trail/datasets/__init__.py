@@ -16,16 +16,27 @@ import torch
 from torch.utils.data import DataLoader, Sampler
 
 from ..utils import common_utils
-from ..utils.registry import lookup
+from ..utils.registry import lookup, make_register
 from .dataset import DatasetTemplate
 
 _DATASET_MODULES = {"KittiDataset": ".kitti.kitti_dataset", "WaymoDataset": ".waymo.waymo_dataset"}
+_PLUGINS: Dict[str, type] = {}
+
+_register_plugin = make_register(_PLUGINS, "DATA_CONFIG.DATASET")
+
+
+def register(cls_or_name: Any = None, name: Optional[str] = None) -> Any:
+    """Add a dataset class from outside the package: `@register` or `@register('Name')`."""
+    result = _register_plugin(cls_or_name, name)
+    globals().pop("__all__", None)  # rebuilt with the plugin on next access
+    return result
 
 
 def _registry() -> Dict[str, type]:
     table = {"DatasetTemplate": DatasetTemplate}
     for name, module in _DATASET_MODULES.items():
         table[name] = getattr(importlib.import_module(module, __name__), name)
+    table.update(_PLUGINS)
     return table
 
 

@@ -14,7 +14,7 @@ import io
 import numbers
 import os
 import pickle
-import zipfile
+import re
 from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Optional, Union
@@ -98,15 +98,20 @@ def load_checkpoint(filename: Union[str, Path], map_location: Any = "cpu", allow
             checkpoint = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as err:
         message = str(err)
-        if "numpy" in message:
+        unsupported = re.search(r"Unsupported global: GLOBAL (\S+)", message)
+        if unsupported and "numpy" in unsupported.group(1) and not allow_numpy_scalars:
             raise CheckpointError(
                 f"checkpoint {path} holds numpy scalars (an OpenPCDet training checkpoint); if you trust it, load "
                 f"it with allow_numpy_scalars=True (CLI: --allow_numpy_scalars)"
             ) from None
-        raise CheckpointError(f"checkpoint {path} cannot be loaded safely: {message.splitlines()[0][:200]}") from None
-    except (EOFError, RuntimeError, zipfile.BadZipFile, ValueError, OSError) as err:
-        raise CheckpointError(f"checkpoint {path} is corrupt or truncated ({type(err).__name__}: "
-                              f"{str(err).splitlines()[0][:160] if str(err) else 'no detail'})") from None
+        if unsupported:
+            raise CheckpointError(f"checkpoint {path} cannot be loaded safely: it pickles {unsupported.group(1)}, "
+                                  f"which is not a tensor or plain value") from None
+        raise CheckpointError(f"{path} is not a torch checkpoint (or is corrupt)") from None
+    except Exception as err:  # the unpickler raises many types on junk bytes; one line for all of them
+        detail = str(err).splitlines()[0][:160] if str(err) else "no detail"
+        raise CheckpointError(f"{path} is not a torch checkpoint, or is corrupt or truncated "
+                              f"({type(err).__name__}: {detail})") from None
     if not isinstance(checkpoint, dict):
         raise CheckpointError(f"checkpoint {path} holds a {type(checkpoint).__name__}, expected a dict")
     return checkpoint

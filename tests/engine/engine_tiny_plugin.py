@@ -88,18 +88,7 @@ class TinySceneDataset(DatasetTemplate):
             {"centre_recall": recall, "centre_precision": precision}
 
 
-def _register_dataset(cls: type) -> None:
-    """Through the datasets registry's `register` when it has one; else into its name tables."""
-    if callable(getattr(datasets_pkg, "register", None)):
-        datasets_pkg.register(cls)
-        return
-    lazy_modules = getattr(datasets_pkg, "_DATASET_MODULES", None)
-    if isinstance(lazy_modules, dict):  # names resolved by importing a module on each lookup
-        lazy_modules[cls.__name__] = __name__
-    datasets_pkg.__all__[cls.__name__] = cls
-
-
-_register_dataset(TinySceneDataset)
+datasets_pkg.register(TinySceneDataset)
 
 
 @register("TinyPointDetector")

@@ -83,7 +83,7 @@ def test_openpcdet_checkpoint_with_numpy_scalars_needs_explicit_opt_in(tmp_path)
 def test_arbitrary_objects_are_refused_even_with_the_opt_in(tmp_path):
     path = tmp_path / "evil.pth"
     torch.save({"model_state": {}, "x": Payload()}, path)  # any class outside the allowlist
-    with pytest.raises(CheckpointError, match="cannot be loaded safely"):
+    with pytest.raises(CheckpointError, match="cannot be loaded safely: it pickles .*Payload"):
         load_checkpoint(path, allow_numpy_scalars=True)
 
 
@@ -99,6 +99,12 @@ def test_missing_empty_and_truncated_files_are_one_line_errors(tmp_path):
     with pytest.raises(CheckpointError, match="cut.pth") as err:
         load_checkpoint(tmp_path / "cut.pth")
     assert "\n" not in str(err.value)
+    (tmp_path / "junk.pth").write_text("these are not the weights you are looking for")
+    with pytest.raises(CheckpointError, match="junk.pth is not a torch checkpoint"):
+        load_checkpoint(tmp_path / "junk.pth")
+    (tmp_path / "junk2.pth").write_bytes(b"hello world junk")
+    with pytest.raises(CheckpointError, match="junk2.pth"):
+        load_checkpoint(tmp_path / "junk2.pth")
 
 
 def test_unstorable_values_are_rejected_before_writing(tmp_path):
