@@ -150,10 +150,12 @@ def run_guarded(main: Callable[[], object], prog: str) -> int:
 
     Other exceptions (bugs) keep their traceback. PCDET_TRAIL_DEBUG=1 re-raises everything.
     """
+    from pcdet_trail.engine import dist as dist_utils
     from pcdet_trail.engine.train_utils import NonFiniteLossError
 
     try:
         main()
+        dist_utils.barrier()  # no rank tears the process group down while another still talks to it
     except (*USER_ERRORS, NonFiniteLossError) as err:
         if os.environ.get(DEBUG_ENV, "") not in ("", "0"):
             raise
@@ -165,4 +167,6 @@ def run_guarded(main: Callable[[], object], prog: str) -> int:
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr, flush=True)
         return 130
+    finally:
+        dist_utils.destroy_dist()
     return 0

@@ -12,6 +12,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from pcdet_trail.utils import box_utils
+
 
 def _code_weights_tensor(code_weights: Optional[Sequence[float]]) -> Optional[torch.Tensor]:
     if code_weights is None:
@@ -118,8 +120,6 @@ def get_corner_loss_lidar(pred_bbox3d: torch.Tensor, gt_bbox3d: torch.Tensor) ->
 
     pred_bbox3d, gt_bbox3d: (N, 7) -> (N,).
     """
-    from pcdet_trail.utils import box_utils  # the datasets floor owns box geometry
-
     if pred_bbox3d.shape[0] != gt_bbox3d.shape[0]:
         raise ValueError(f"get_corner_loss_lidar: {pred_bbox3d.shape[0]} predicted vs {gt_bbox3d.shape[0]} gt boxes")
     pred_corners = box_utils.boxes_to_corners_3d(pred_bbox3d)  # (N, 8, 3)

@@ -111,7 +111,6 @@ def test_reg_loss_centernet_gathers_at_indices():
 
 
 def test_corner_loss_zero_for_same_and_flipped_box():
-    pytest.importorskip("pcdet_trail.utils.box_utils")
     box = torch.tensor([[1.0, 2.0, -1.0, 3.9, 1.6, 1.5, 0.3]])
     flipped = box.clone()
     flipped[0, 6] += np.pi
