@@ -16,11 +16,12 @@ Two details matter on 4 frames:
   averaging, no gradient step): `recalibrate_batchnorm`.
 * OpenPCDet's KITTI metric cannot reach 100 with fewer than ~40 gt boxes: `get_thresholds` yields one
   threshold per recalled gt, and AP_R40 sums the first 40 of them, so even the ground truth itself scores
-  about N/40 when N < 40 (4 simulated frames hold ~15 moderate cars). The metric is therefore also
+  about N/40 when N < 40 (the 4 simulated frames hold ~13 moderate cars). The metric is therefore also
   computed with the frames listed `--kitti_repeat` times (same frames, same detections, the PR curve
   sampled as on a real split); both numbers are printed, with the ground-truth-as-detections bound
   of the raw one, and the goal applies to the repeated one.
-Exit status 1 when a goal is missed. About 20-40 minutes on 2 (shared) CPU threads.
+Exit status 1 when a goal is missed. About 10 minutes on 2 idle CPU threads (SECOND 100 steps ~1.5 min,
+CenterPoint 300 steps ~7 min, plus simulation and evaluation); several times that on a shared machine.
 """
 import argparse
 import copy
@@ -49,7 +50,7 @@ DETECTORS = {
                    infos=['-m', 'pcdet_trail.datasets.kitti.kitti_dataset', 'create_kitti_infos',
                           'cfgs/dataset_configs/kitti_dataset.yaml']),
     'centerpoint': dict(cfg='cfgs/waymo_models/centerpoint_tiny.yaml', format='waymo',
-                        metric='OBJECT_TYPE_TYPE_VEHICLE_LEVEL_1/AP', goal=0.90, epochs=100, lr=5e-3,
+                        metric='OBJECT_TYPE_TYPE_VEHICLE_LEVEL_1/AP', goal=0.90, epochs=150, lr=5e-3,
                         infos=['-m', 'pcdet_trail.datasets.waymo.waymo_dataset', 'create_waymo_infos',
                                'cfgs/dataset_configs/waymo_dataset.yaml']),
 }
@@ -200,7 +201,7 @@ def main() -> int:
     parser.add_argument('--only', choices=sorted(DETECTORS), default=None)
     parser.add_argument('--work_dir', type=Path, default=None, help='where to simulate (default: a temp dir)')
     parser.add_argument('--frames', type=int, default=4)
-    parser.add_argument('--epochs', type=int, default=None, help='default: 50 (second), 100 (centerpoint)')
+    parser.add_argument('--epochs', type=int, default=None, help='default: 50 (second), 150 (centerpoint)')
     parser.add_argument('--batch_size', type=int, default=2)
     parser.add_argument('--lr', type=float, default=None, help='peak Adam lr; default: 3e-3 (second), 5e-3 (centerpoint)')
     parser.add_argument('--threads', type=int, default=2)
