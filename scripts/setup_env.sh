@@ -14,10 +14,12 @@ if ! "$PY" -c "import torch" >/dev/null 2>&1; then
   "${PIP[@]}" "${TORCH_PIN}"
 fi
 
-if ! "$PY" - <<'PYEOF' >/dev/null 2>&1
+REPO="$(pwd)"
+# Checked from another folder, so the checkout itself on sys.path cannot hide a missing or foreign install.
+if ! (cd / && "$PY" - "$REPO" <<'PYEOF') >/dev/null 2>&1
 import importlib.util, pathlib, sys
 spec = importlib.util.find_spec("pcdet_trail")
-ok = spec is not None and pathlib.Path(spec.origin).resolve().parent == pathlib.Path("pcdet_trail").resolve()
+ok = spec is not None and pathlib.Path(spec.origin).resolve().parent == pathlib.Path(sys.argv[1], "pcdet_trail").resolve()
 for mod in ("numpy", "easydict", "yaml", "scipy", "sklearn", "numba", "tqdm", "matplotlib"):
     ok = ok and importlib.util.find_spec(mod) is not None
 sys.exit(0 if ok else 1)
