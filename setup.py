@@ -15,7 +15,7 @@ setup(
     long_description_content_type="text/markdown",
     license="Apache-2.0",
     packages=find_packages(include=["pcdet_trail", "pcdet_trail.*"]),
-    python_requires=">=3.9",
+    python_requires=">=3.10",  # torch==2.13.0 (scripts/setup_env.sh) has wheels for 3.10+; tested on 3.11
     # torch is pinned by scripts/setup_env.sh when missing; a range here never pulls a CUDA build
     # once a torch is installed.
     install_requires=[
@@ -25,12 +25,20 @@ setup(
         "pyyaml>=5.4",
         "scipy>=1.9",
         "scikit-learn>=1.1",
-        "numba>=0.57",
         "tqdm>=4.60",
         "matplotlib>=3.5",
+        "pillow>=8.0",  # PNG images of the simulator (also a dependency of matplotlib)
     ],
+    # numba is an accelerator, not a requirement: without it the CPU ops run their torch paths
+    # (same results, slower; see pcdet_trail/ops/_numba.py). scripts/setup_env.sh installs it when it can.
     extras_require={
+        "fast": ["numba>=0.57"],
         "test": ["pytest>=7", "shapely>=2.0"],
+        # TensorBoard event files for the training scalars (without it: tensorboard/scalars.jsonl)
+        "tensorboard": ["tensorboard>=2.10"],
         "oracles": ["spconv==2.3.8", "shapely>=2.0", "average-minimum-distance"],
+        # readers of users' own scans (pcdet_trail/datasets/custom/point_readers.py)
+        "pcd": ["pypcd4>=1.0"],
+        "las": ["laspy>=2.0"],
     },
 )

@@ -2,7 +2,8 @@
 
     python benchmarks/bench_second.py [--threads 2] [--repeats 7] [--points 20000] [--device cpu|cuda]
 
-The reference is OpenPCDet's VoxelBackBone8x layer list (openpcdet_facts.md §4.1) rebuilt here from
+The reference is OpenPCDet's VoxelBackBone8x layer list (`pcdet/models/backbones_3d/spconv_backbone.py`)
+rebuilt here from
 `spconv.pytorch` modules (pip install spconv==2.3.8, CPU build), carrying our weights. Rows:
 * backbone_3d forward / forward+backward: VoxelBackBone8x alone, voxels -> encoded tensor (+ dense BEV);
 * SECOND forward (eval, incl. NMS) / forward+backward (train, loss.backward()): the whole detector,

@@ -33,7 +33,7 @@ from easydict import EasyDict  # noqa: E402
 from pcdet_trail.config import cfg_from_list, cfg_from_yaml_file  # noqa: E402
 from pcdet_trail.datasets import build_dataloader  # noqa: E402
 from pcdet_trail.engine.optimization import build_optimizer, build_scheduler  # noqa: E402
-from pcdet_trail.engine.tb_logger import ScalarEventWriter  # noqa: E402
+from pcdet_trail.engine.tb_logger import create_summary_writer  # noqa: E402
 from pcdet_trail.engine.train_utils import TrainStats, train_one_epoch  # noqa: E402
 from pcdet_trail.models import build_network, model_fn_decorator  # noqa: E402
 from pcdet_trail.utils.checkpoint import checkpoint_state, save_checkpoint  # noqa: E402
@@ -70,7 +70,7 @@ def time_engine(cfg, loader, model, optimizer, iters: int, tb_dir: Path) -> Tupl
     scheduler, _ = build_scheduler(optimizer, iters, 1, -1, cfg.OPTIMIZATION)
     stats = TrainStats()
     cpu_start = time.process_time()
-    with ScalarEventWriter(tb_dir) as tb_log:
+    with create_summary_writer(tb_dir) as tb_log:
         train_one_epoch(model, optimizer, loader, model_fn_decorator(), scheduler, 0, cfg.OPTIMIZATION, rank=0,
                         tbar=None, total_it_each_epoch=iters, tb_log=tb_log, stats=stats, total_epochs=1)
     cpu = (time.process_time() - cpu_start) / iters

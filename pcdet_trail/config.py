@@ -16,6 +16,8 @@ from typing import Any, List, Optional, Sequence, Union
 import yaml
 from easydict import EasyDict
 
+from pcdet_trail.utils.errors import ConfigError
+
 BASE_KEY = "_BASE_CONFIG_"
 ROOT_DIR = (Path(__file__).resolve().parent / "..").resolve()
 
@@ -28,23 +30,31 @@ OPTIONAL_KEYS = {
 }
 
 
-class ConfigError(ValueError):
-    """A config file or override that cannot be used; the message names the file or key."""
+def cfg_path_candidates(cfg_file: Union[str, Path], including_file: Optional[Path] = None) -> List[Path]:
+    """Where a cfg path may be, in order: as given (cwd), the including file's folder, the repository root and
+    its `cfgs/` (so `cfgs/...` and OpenPCDet's `tools/`-relative paths work from any directory)."""
+    path = Path(cfg_file).expanduser()
+    if path.is_absolute():
+        return [path]
+    candidates = [Path.cwd() / path]
+    if including_file is not None:
+        candidates.append(including_file.parent / path)
+    return candidates + [ROOT_DIR / path, ROOT_DIR / "cfgs" / path]
+
+
+def resolve_cfg_path(cfg_file: Union[str, Path], including_file: Optional[Path] = None) -> Optional[Path]:
+    """The first existing candidate of `cfg_path_candidates` (resolved), or None."""
+    for candidate in cfg_path_candidates(cfg_file, including_file):
+        if candidate.is_file():
+            return candidate.resolve()
+    return None
 
 
 def _resolve_base_path(base: str, including_file: Optional[Path]) -> Path:
-    """First existing candidate among cwd, the including file's folder, the repo root and `cfgs/`."""
-    base_path = Path(base).expanduser()
-    if base_path.is_absolute():
-        candidates = [base_path]
-    else:
-        candidates = [Path.cwd() / base_path]
-        if including_file is not None:
-            candidates.append(including_file.parent / base_path)
-        candidates += [ROOT_DIR / base_path, ROOT_DIR / "cfgs" / base_path]
-    for candidate in candidates:
-        if candidate.is_file():
-            return candidate.resolve()
+    found = resolve_cfg_path(base, including_file)
+    if found is not None:
+        return found
+    candidates = cfg_path_candidates(base, including_file)
     where = f" (included from {including_file})" if including_file else ""
     tried = ", ".join(str(c) for c in candidates)
     raise ConfigError(f"{BASE_KEY} file '{base}'{where} not found; tried: {tried}")
@@ -87,14 +97,9 @@ def merge_new_config(config: EasyDict, new_config: dict, including_file: Optiona
 
 def cfg_from_yaml_file(cfg_file: Union[str, Path], config: EasyDict) -> EasyDict:
     """Load `cfg_file` (resolved like a `_BASE_CONFIG_` path) and merge it into `config`."""
-    path = Path(cfg_file).expanduser()
-    if not path.is_file():
-        candidates = [ROOT_DIR / path, ROOT_DIR / "cfgs" / path] if not path.is_absolute() else []
-        found = [c for c in candidates if c.is_file()]
-        if not found:
-            raise ConfigError(f"config file not found: {cfg_file}")
-        path = found[0]
-    path = path.resolve()
+    path = resolve_cfg_path(cfg_file)
+    if path is None:
+        raise ConfigError(f"config file not found: {cfg_file}")
     merge_new_config(config, _load_yaml(path), path, (path,))
     return config
 

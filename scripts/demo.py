@@ -1,5 +1,6 @@
 #!/usr/bin/env python
-"""Run a trained detector on point-cloud files, as OpenPCDet's tools/demo.py, saving bird's-eye-view PNGs.
+"""Run a trained detector on point-cloud files, as OpenPCDet's tools/demo.py, saving per frame a bird's-eye-view
+PNG and a self-contained interactive 3D HTML page (ground truth too for frames in a KITTI layout).
 
     python scripts/demo.py --cfg_file cfgs/kitti_models/second.yaml --ckpt second.pth --data_path points.bin
 """

@@ -7,7 +7,9 @@ import pytest
 from easydict import EasyDict
 
 from pcdet_trail.config import (ConfigError, ROOT_DIR, cfg, cfg_from_list, cfg_from_yaml_file, flatten_config,
-                                log_config_to_file, set_runtime_keys)
+                                log_config_to_file, resolve_cfg_path, set_runtime_keys)
+from pcdet_trail.datasets import dataset as dataset_module
+from pcdet_trail.engine.experiment import copy_cfg_file
 
 DUMPS = Path(__file__).parent / "data" / "reference" / "openpcdet_cfg_dumps.txt"
 
@@ -138,3 +140,17 @@ def test_set_may_add_the_label_ratio_keys_only():
         cfg_from_list(["DATA_CONFIG.LABEL_RATIO", "all"], _second())
     with pytest.raises(ConfigError, match="unknown key 'DATA_CONFIG.LABEL_RATIOS'"):
         cfg_from_list(["DATA_CONFIG.LABEL_RATIOS", "0.2"], _second())
+
+
+def test_one_resolver_for_cfg_files_bases_and_copies(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    second = ROOT_DIR / "cfgs" / "kitti_models" / "second.yaml"
+    assert resolve_cfg_path("cfgs/kitti_models/second.yaml") == second  # the repository root
+    assert resolve_cfg_path("kitti_models/second.yaml") == second  # OpenPCDet's tools/-relative cfgs/
+    (tmp_path / "kitti_models").mkdir()
+    (tmp_path / "kitti_models" / "second.yaml").write_text("A: 1\n")
+    assert resolve_cfg_path("kitti_models/second.yaml") == tmp_path / "kitti_models" / "second.yaml"  # cwd first
+    assert resolve_cfg_path("nope.yaml") is None
+    copy_cfg_file("cfgs/kitti_models/second.yaml", tmp_path)
+    assert (tmp_path / "second.yaml").read_bytes() == second.read_bytes()
+    assert dataset_module.ROOT_DIR is ROOT_DIR

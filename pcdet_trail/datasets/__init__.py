@@ -1,52 +1,41 @@
 """Datasets registry and `build_dataloader` (OpenPCDet's `pcdet.datasets`).
 
-`__all__` is OpenPCDet's dict {name: class}. The dataset modules are imported on first use (PEP 562), so
-`python -m pcdet_trail.datasets.kitti.kitti_dataset ...` does not import itself twice.
+`__all__` is OpenPCDet's dict {`DATA_CONFIG.DATASET`: class}; `register` adds a class from outside the package
+(`@register` or `@register('Name')`), as the model registries do.
 """
 from __future__ import annotations
 
-import importlib
 import itertools
 import math
+import warnings
 from functools import partial
 from pathlib import Path
-from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple, Union
+from typing import Iterator, List, Optional, Sequence, Tuple, Union
 
 import torch
 from torch.utils.data import DataLoader, Sampler
 
-from ..utils import common_utils
-from ..utils.registry import lookup, make_register
-from .dataset import DatasetTemplate
+# `python -m pcdet_trail.datasets.kitti.kitti_dataset create_kitti_infos ...` (OpenPCDet's command) runs a module
+# this package has already imported below; runpy's "found in sys.modules" warning is harmless there.
+warnings.filterwarnings("ignore", message=r"'pcdet_trail\.datasets\..*' found in sys\.modules",
+                        category=RuntimeWarning)
 
-_DATASET_MODULES = {"KittiDataset": ".kitti.kitti_dataset", "WaymoDataset": ".waymo.waymo_dataset"}
-_PLUGINS: Dict[str, type] = {}
+from pcdet_trail.utils.errors import DatasetError  # noqa: E402
+from ..utils import common_utils  # noqa: E402
+from ..utils.registry import lookup, make_register  # noqa: E402
+from .custom.custom_dataset import CustomDataset  # noqa: E402
+from .dataset import DatasetTemplate  # noqa: E402
+from .kitti.kitti_dataset import KittiDataset  # noqa: E402
+from .waymo.waymo_dataset import WaymoDataset  # noqa: E402
 
-_register_plugin = make_register(_PLUGINS, "DATA_CONFIG.DATASET")
+__all__ = {
+    "DatasetTemplate": DatasetTemplate,
+    "KittiDataset": KittiDataset,
+    "WaymoDataset": WaymoDataset,
+    "CustomDataset": CustomDataset,
+}
 
-
-def register(cls_or_name: Any = None, name: Optional[str] = None) -> Any:
-    """Add a dataset class from outside the package: `@register` or `@register('Name')`."""
-    result = _register_plugin(cls_or_name, name)
-    globals().pop("__all__", None)  # rebuilt with the plugin on next access
-    return result
-
-
-def _registry() -> Dict[str, type]:
-    table = {"DatasetTemplate": DatasetTemplate}
-    for name, module in _DATASET_MODULES.items():
-        table[name] = getattr(importlib.import_module(module, __name__), name)
-    table.update(_PLUGINS)
-    return table
-
-
-def __getattr__(name: str) -> Any:
-    if name == "__all__":
-        globals()["__all__"] = _registry()
-        return globals()["__all__"]
-    if name in _DATASET_MODULES:
-        return getattr(importlib.import_module(_DATASET_MODULES[name], __name__), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+register = make_register(__all__, "DATA_CONFIG.DATASET")
 
 
 class DistributedSampler(Sampler):
@@ -106,12 +95,12 @@ def build_dataloader(dataset_cfg, class_names: List[str], batch_size: int, dist:
                      total_epochs: int = 0) -> Tuple[DatasetTemplate, DataLoader, Optional[Sampler]]:
     """Build `DATASET` from the registry and its loader; `dist` uses a DistributedSampler (padded for
     training, unpadded for evaluation)."""
-    dataset_cls = lookup(_registry(), dataset_cfg.DATASET, "DATA_CONFIG.DATASET")
+    dataset_cls = lookup(__all__, dataset_cfg.DATASET, "DATA_CONFIG.DATASET")
     dataset = dataset_cls(dataset_cfg=dataset_cfg, class_names=class_names, root_path=root_path,
                           training=training, logger=logger)
     if len(dataset) == 0:
-        raise ValueError(f"{dataset_cfg.DATASET} at {dataset.root_path} has no {dataset.mode} frames "
-                         f"(missing info files? run the dataset's create_*_infos command)")
+        raise DatasetError(f"{dataset_cfg.DATASET} at {dataset.root_path} has no {dataset.mode} frames "
+                           f"(missing info files? run the dataset's create_*_infos command)")
     if merge_all_iters_to_one_epoch:
         dataset.merge_all_iters_to_one_epoch(merge=True, epochs=total_epochs)
     sampler = None

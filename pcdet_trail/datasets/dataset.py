@@ -1,4 +1,4 @@
-"""`DatasetTemplate` and `collate_batch` (OpenPCDet's `pcdet.datasets.dataset`, facts §5.5).
+"""`DatasetTemplate` and `collate_batch` (OpenPCDet's `pcdet/datasets/dataset.py`).
 
 A subclass loads one frame into `input_dict` (points, gt_boxes, gt_names, frame_id, calib, ...) and calls
 `prepare_data`, which runs: data augmentor (training) -> keep CLASS_NAMES boxes, append the 1-based class
@@ -15,18 +15,23 @@ from __future__ import annotations
 import logging
 from collections import defaultdict
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Union
+from typing import Any, Callable, Dict, List, Optional, Union
 
 import numpy as np
 import torch
 import torch.utils.data as torch_data
+from easydict import EasyDict
 
+from pcdet_trail.config import ROOT_DIR, cfg_from_yaml_file
+from pcdet_trail.utils.errors import ConfigError, DatasetError
+from pcdet_trail.utils.pickle_io import load_pickle
+from ..trail.views import flatten_paired_samples, prepare_paired_views, trail_views_config
 from ..utils import common_utils
 from .augmentor.data_augmentor import DataAugmentor
+from .label_ratio import apply_label_ratio
 from .processor.data_processor import DataProcessor
 from .processor.point_feature_encoder import PointFeatureEncoder
 
-ROOT_DIR = (Path(__file__).resolve().parent / "../..").resolve()
 MAX_CONSECUTIVE_SKIPS = 100
 
 
@@ -41,10 +46,6 @@ def resolve_data_path(data_path: Union[str, Path]) -> Path:
 
 def load_dataset_cfg(cfg_file: Union[str, Path]):
     """A dataset yaml (or a model yaml's DATA_CONFIG) as an EasyDict (for the info-creation commands)."""
-    from easydict import EasyDict
-
-    from ..config import cfg_from_yaml_file
-
     config = cfg_from_yaml_file(cfg_file, EasyDict())
     return config.DATA_CONFIG if "DATA_CONFIG" in config else config
 
@@ -54,8 +55,8 @@ def check_finite_points(points: np.ndarray, source: Union[str, Path]) -> np.ndar
     finite = np.isfinite(points)
     if not finite.all():
         bad_rows = int((~finite.all(axis=1)).sum())
-        raise ValueError(f"point file {source}: {bad_rows} of {points.shape[0]} points have NaN/inf values "
-                         f"(expected finite float32 coordinates and features)")
+        raise DatasetError(f"point file {source}: {bad_rows} of {points.shape[0]} points have NaN/inf values "
+                           f"(expected finite float32 coordinates and features)")
     return points
 
 
@@ -94,6 +95,8 @@ class DatasetTemplate(torch_data.Dataset):
         self.total_epochs = 0
         self._merge_all_iters_to_one_epoch = False
         self.depth_downsample_factor = getattr(self.data_processor, "depth_downsample_factor", None)
+        # TraIL-Det pre-training: two paired views per frame (pcdet_trail/trail/views.py)
+        self.trail_views = trail_views_config(self.dataset_cfg) if self.training else None
 
     @property
     def mode(self) -> str:
@@ -112,8 +115,32 @@ class DatasetTemplate(torch_data.Dataset):
         """Raise if CLASS_NAMES has a name this dataset never labels."""
         unknown = [name for name in (self.class_names or []) if name not in known]
         if unknown:
-            raise ValueError(f"{type(self).__name__}: unknown class name(s) {unknown} in CLASS_NAMES; "
-                             f"known: {', '.join(known)}")
+            raise ConfigError(f"{type(self).__name__}: unknown class name(s) {unknown} in CLASS_NAMES; "
+                              f"known: {', '.join(known)}")
+
+    def read_info_files(self, info_paths: List[str], dataset_name: str, create_command: str,
+                        unlabeled_note: Optional[str] = None) -> List[dict]:
+        """The infos of the `INFO_PATH` files under root_path, concatenated; a missing file is logged and skipped
+        (a warning naming `create_command`, or with UNLABELED an info line, silent when `unlabeled_note` is None)."""
+        infos: List[dict] = []
+        for info_path in info_paths:
+            info_path = self.root_path / info_path
+            if not info_path.exists():
+                if not self.unlabeled:
+                    self.logger.warning(f"{dataset_name} info file not found: {info_path} (run {create_command})")
+                elif unlabeled_note is not None:
+                    self.logger.info(f"{dataset_name} info file not found: {info_path} ({unlabeled_note})")
+                continue
+            infos.extend(load_pickle(info_path, list))
+        return infos
+
+    def select_labelled_infos(self, infos: List[dict], frame_key: Callable[[dict], Any]) -> List[dict]:
+        """Training infos kept by LABEL_RATIO, with the gt database restricted to their frames (no label leaks)."""
+        if not self.training:
+            return infos
+        infos = apply_label_ratio(infos, self.dataset_cfg, self.training, self.logger)
+        self.restrict_gt_database([frame_key(info) for info in infos])
+        return infos
 
     def restrict_gt_database(self, frame_keys) -> None:
         """With LABEL_RATIO set, keep only gt-sampling objects from the kept training frames."""
@@ -196,8 +223,8 @@ class DatasetTemplate(torch_data.Dataset):
     def _augment(self, data_dict: dict) -> dict:
         labeled = not self.unlabeled
         if labeled and "gt_boxes" not in data_dict:
-            raise ValueError(f"{type(self).__name__}: training sample {data_dict.get('frame_id')} has no gt_boxes "
-                             f"(set DATA_CONFIG.UNLABELED: True for label-free pre-training)")
+            raise DatasetError(f"{type(self).__name__}: training sample {data_dict.get('frame_id')} has no gt_boxes "
+                               f"(set DATA_CONFIG.UNLABELED: True for label-free pre-training)")
         if not labeled:
             data_dict["gt_boxes"] = np.zeros((0, 7), dtype=np.float32)
             data_dict["gt_names"] = np.zeros(0, dtype=str)
@@ -216,6 +243,8 @@ class DatasetTemplate(torch_data.Dataset):
         points = data_dict.get("points", None)
         if points is not None and len(points) == 0:
             return self._skip_frame(data_dict, "empty point cloud")
+        if self.training and getattr(self, "trail_views", None) is not None:
+            return prepare_paired_views(self, data_dict)  # {'trail_views': [view0, view1]}
         if self.training:
             data_dict = self._augment(data_dict)
         data_dict = self.set_lidar_aug_matrix(data_dict)
@@ -234,8 +263,9 @@ class DatasetTemplate(torch_data.Dataset):
 
     @staticmethod
     def collate_batch(batch_list: List[Optional[dict]], _unused: bool = False) -> Dict[str, Any]:
-        """Samples -> batch_dict (facts §5.5); skipped (None) samples are left out."""
-        batch_list = [sample for sample in batch_list if sample is not None]
+        """Samples -> batch_dict (as OpenPCDet's `DatasetTemplate.collate_batch`); skipped (None) samples are
+        left out."""
+        batch_list = [sample for sample in flatten_paired_samples(batch_list) if sample is not None]
         data_dict = defaultdict(list)
         for cur_sample in batch_list:
             for key, val in cur_sample.items():
@@ -263,7 +293,7 @@ def _pad_stack(val: List[np.ndarray], batch_size: int) -> np.ndarray:
 
 
 def _collate_key(key: str, val: list, batch_size: int) -> Any:
-    if key in ("voxels", "voxel_num_points"):
+    if key in ("voxels", "voxel_num_points", "trail_point_index"):
         return np.concatenate(val, axis=0)
     if key in ("points", "voxel_coords"):
         padded = [np.pad(coor, ((0, 0), (1, 0)), mode="constant", constant_values=i) for i, coor in enumerate(val)]

@@ -17,12 +17,13 @@ from __future__ import annotations
 from typing import List
 
 import numpy as np
+from pcdet_trail.utils.errors import ConfigError
 
 
 def check_label_ratio(ratio: float) -> float:
     ratio = float(ratio)
     if not 0.0 < ratio <= 1.0:
-        raise ValueError(f"DATA_CONFIG.LABEL_RATIO must be in (0, 1], got {ratio}")
+        raise ConfigError(f"DATA_CONFIG.LABEL_RATIO must be in (0, 1], got {ratio}")
     return ratio
 
 

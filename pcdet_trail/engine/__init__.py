@@ -5,9 +5,9 @@ PNG figures. `scripts/train.py`, `scripts/test.py` and `scripts/demo.py` are thi
 """
 from pcdet_trail.engine.eval_utils import eval_one_epoch, eval_single_ckpt, repeat_eval_ckpt
 from pcdet_trail.engine.optimization import OneCycle, OptimWrapper, build_optimizer, build_scheduler
-from pcdet_trail.engine.train_utils import NonFiniteLossError, train_model, train_one_epoch
+from pcdet_trail.engine.train_utils import NonFiniteLossError, TrainSettings, train_model, train_one_epoch
 
 __all__ = [
     "NonFiniteLossError", "OneCycle", "OptimWrapper", "build_optimizer", "build_scheduler", "eval_one_epoch",
-    "eval_single_ckpt", "repeat_eval_ckpt", "train_model", "train_one_epoch",
+    "eval_single_ckpt", "repeat_eval_ckpt", "TrainSettings", "train_model", "train_one_epoch",
 ]

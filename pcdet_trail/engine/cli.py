@@ -17,9 +17,9 @@ from typing import Callable, List, Optional, Sequence, Tuple
 
 from easydict import EasyDict
 
-from pcdet_trail.config import ConfigError, cfg, cfg_from_list, cfg_from_yaml_file, set_runtime_keys
-from pcdet_trail.utils.checkpoint import CheckpointError
-from pcdet_trail.utils.registry import UnknownNameError
+from pcdet_trail.config import cfg, cfg_from_list, cfg_from_yaml_file, set_runtime_keys
+from pcdet_trail.engine import dist as dist_utils
+from pcdet_trail.utils.errors import PcdetTrailError, UsageError
 
 PLUGINS_ENV = "PCDET_TRAIL_PLUGINS"
 DEBUG_ENV = "PCDET_TRAIL_DEBUG"
@@ -107,14 +107,14 @@ def import_plugins() -> List[str]:
         try:
             importlib.import_module(name)
         except ImportError as err:
-            raise ValueError(f"{PLUGINS_ENV}: cannot import plugin module '{name}' ({err})") from None
+            raise UsageError(f"{PLUGINS_ENV}: cannot import plugin module '{name}' ({err})") from None
     return names
 
 
 def load_cfg(cfg_file: Optional[str], set_cfgs: Optional[Sequence[str]], config: EasyDict = cfg) -> EasyDict:
     """`cfg_from_yaml_file` + TAG/EXP_GROUP_PATH + `--set`, as OpenPCDet's parse_config."""
     if not cfg_file:
-        raise ValueError("--cfg_file is required (e.g. --cfg_file cfgs/kitti_models/second.yaml)")
+        raise UsageError("--cfg_file is required (e.g. --cfg_file cfgs/kitti_models/second.yaml)")
     cfg_from_yaml_file(cfg_file, config)
     set_runtime_keys(cfg_file, config)
     if set_cfgs:
@@ -142,26 +142,19 @@ def parse_config(parser: argparse.ArgumentParser,
     return args, cfg
 
 
-USER_ERRORS = (ConfigError, CheckpointError, UnknownNameError, FileNotFoundError, ValueError, KeyError)
-
-
 def run_guarded(main: Callable[[], object], prog: str) -> int:
-    """Call `main()`; the project's errors become `<prog>: error: <one line>` and exit status 1.
+    """Call `main()`; a user error (`PcdetTrailError`) becomes `<prog>: error: <one line>` and exit status 1.
 
-    Other exceptions (bugs) keep their traceback. PCDET_TRAIL_DEBUG=1 re-raises everything.
+    Every other exception (a bug, a bare `ValueError` from inside an op) keeps its traceback.
+    PCDET_TRAIL_DEBUG=1 re-raises user errors too.
     """
-    from pcdet_trail.engine import dist as dist_utils
-    from pcdet_trail.engine.train_utils import NonFiniteLossError
-
     try:
         main()
         dist_utils.barrier()  # no rank tears the process group down while another still talks to it
-    except (*USER_ERRORS, NonFiniteLossError) as err:
+    except PcdetTrailError as err:
         if os.environ.get(DEBUG_ENV, "") not in ("", "0"):
             raise
         message = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        if isinstance(err, KeyError) and message.startswith("'") and message.endswith("'"):
-            message = f"missing key {message}"
         print(f"{prog}: error: {message}", file=sys.stderr, flush=True)
         return 1
     except KeyboardInterrupt:

@@ -18,6 +18,7 @@ import torch.distributed as dist
 import torch.nn as nn
 
 from pcdet_trail.utils.common_utils import get_dist_info
+from pcdet_trail.utils.errors import UsageError
 
 _MISSING = object()
 TORCHRUN_ENV = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
@@ -45,7 +46,7 @@ def device_for_rank(local_rank: int = 0) -> torch.device:
 def _init_process_group(backend: Optional[str], local_rank: int, timeout_min: float) -> Tuple[int, int]:
     backend = backend or default_backend()
     if backend == "nccl" and not torch.cuda.is_available():
-        raise ValueError("distributed backend 'nccl' needs CUDA; this machine has none (use backend 'gloo')")
+        raise UsageError("distributed backend 'nccl' needs CUDA; this machine has none (use backend 'gloo')")
     if torch.cuda.is_available():
         torch.cuda.set_device(local_rank % torch.cuda.device_count())
     if not dist.is_initialized():
@@ -64,7 +65,7 @@ def init_dist_pytorch(tcp_port: Optional[int] = None, local_rank: Optional[int] 
     """
     missing = [k for k in TORCHRUN_ENV if k not in os.environ]
     if missing:
-        raise ValueError(f"--launcher pytorch needs torchrun's environment ({', '.join(missing)} not set); "
+        raise UsageError(f"--launcher pytorch needs torchrun's environment ({', '.join(missing)} not set); "
                          f"start with scripts/dist_train.sh NGPUS ... or torchrun --nproc_per_node=N ...")
     return _init_process_group(backend, resolve_local_rank(local_rank), timeout_min)
 
@@ -74,11 +75,11 @@ def _slurm_master_addr() -> str:
         return os.environ["MASTER_ADDR"]
     node_list = os.environ.get("SLURM_NODELIST") or os.environ.get("SLURM_JOB_NODELIST")
     if not node_list:
-        raise ValueError("--launcher slurm needs SLURM_NODELIST (run under srun) or MASTER_ADDR")
+        raise UsageError("--launcher slurm needs SLURM_NODELIST (run under srun) or MASTER_ADDR")
     try:
         out = subprocess.run(["scontrol", "show", "hostname", node_list], check=True, capture_output=True, text=True)
     except (OSError, subprocess.CalledProcessError) as err:
-        raise ValueError(f"--launcher slurm: cannot resolve the master node from SLURM_NODELIST ({err}); "
+        raise UsageError(f"--launcher slurm: cannot resolve the master node from SLURM_NODELIST ({err}); "
                          f"set MASTER_ADDR") from None
     return out.stdout.split()[0]
 
@@ -88,7 +89,7 @@ def init_dist_slurm(tcp_port: int, local_rank: Optional[int] = None, backend: Op
     """Join a job started by `srun` (one task per GPU); returns (world_size, rank)."""
     for key in ("SLURM_PROCID", "SLURM_NTASKS"):
         if key not in os.environ:
-            raise ValueError(f"--launcher slurm needs {key} (start the script with srun)")
+            raise UsageError(f"--launcher slurm needs {key} (start the script with srun)")
     rank, world_size = int(os.environ["SLURM_PROCID"]), int(os.environ["SLURM_NTASKS"])
     per_node = max(torch.cuda.device_count(), 1)
     os.environ.setdefault("MASTER_PORT", str(tcp_port))

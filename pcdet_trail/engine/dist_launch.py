@@ -15,6 +15,7 @@ import shlex
 import socket
 import sys
 from typing import List, Mapping, Optional, Sequence
+from pcdet_trail.utils.errors import PcdetTrailError, UsageError
 
 
 def port_is_free(port: int, host: str = "127.0.0.1") -> bool:
@@ -33,7 +34,7 @@ def random_free_port(rng: Optional[random.Random] = None, tries: int = 200) -> i
         port = rng.randrange(49152) + 10000
         if port_is_free(port):
             return port
-    raise ValueError(f"no free TCP port found in {tries} tries; set MASTER_PORT")
+    raise UsageError(f"no free TCP port found in {tries} tries; set MASTER_PORT")
 
 
 def torchrun_command(script: str, nprocs: int, script_args: Sequence[str], env: Mapping[str, str]) -> List[str]:
@@ -43,7 +44,7 @@ def torchrun_command(script: str, nprocs: int, script_args: Sequence[str], env: 
     if nnodes > 1:
         for key in ("NODE_RANK", "MASTER_ADDR", "MASTER_PORT"):
             if key not in env:
-                raise ValueError(f"multi-node (NNODES={nnodes}) needs {key} in the environment")
+                raise UsageError(f"multi-node (NNODES={nnodes}) needs {key} in the environment")
         cmd += [f"--nnodes={nnodes}", f"--node_rank={env['NODE_RANK']}", f"--master_addr={env['MASTER_ADDR']}",
                 f"--master_port={env['MASTER_PORT']}"]
     else:
@@ -64,7 +65,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 2
     try:
         cmd = torchrun_command(script, int(nprocs), argv[2:], os.environ)
-    except ValueError as err:
+    except PcdetTrailError as err:
         print(f"dist_launch: error: {err}", file=sys.stderr)
         return 2
     print("+ " + " ".join(shlex.quote(c) for c in cmd), flush=True)

@@ -15,8 +15,11 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 import torch
 import tqdm
 
+from pcdet_trail.config import cfg as global_cfg
 from pcdet_trail.engine import dist as dist_utils
+from pcdet_trail.engine.tb_logger import create_summary_writer
 from pcdet_trail.models import load_data_to_device
+from pcdet_trail.utils.checkpoint import check_checkpoint_matches
 from pcdet_trail.utils.common_utils import AverageMeter, atomic_pickle_dump, atomic_write_bytes
 
 PathLike = Union[str, Path]
@@ -202,8 +205,6 @@ def _numpy_kwargs(args: Any) -> Dict[str, bool]:
 def eval_single_ckpt(model: torch.nn.Module, test_loader: Any, args: Any, eval_output_dir: PathLike,
                      logger: logging.Logger, epoch_id: Any, dist_test: bool = False, cfg: Any = None) -> dict:
     """Load `args.ckpt` (+ `args.pretrained_model` merged over it) and evaluate once."""
-    from pcdet_trail.engine.checkpoint_check import check_checkpoint_matches
-
     cfg = cfg if cfg is not None else _global_cfg()
     pretrained = getattr(args, "pretrained_model", None)
     check_checkpoint_matches(model, args.ckpt, what="--ckpt", extra_paths=[pretrained],
@@ -222,9 +223,6 @@ def repeat_eval_ckpt(model: torch.nn.Module, test_loader: Any, args: Any, eval_o
 
     Unlike OpenPCDet, `max_waiting_mins == 0` returns as soon as nothing is left (no final 30 s sleep).
     """
-    from pcdet_trail.engine.checkpoint_check import check_checkpoint_matches
-    from pcdet_trail.engine.tb_logger import create_summary_writer
-
     cfg = cfg if cfg is not None else _global_cfg()
     eval_output_dir = Path(eval_output_dir)
     eval_output_dir.mkdir(parents=True, exist_ok=True)
@@ -273,9 +271,7 @@ def repeat_eval_ckpt(model: torch.nn.Module, test_loader: Any, args: Any, eval_o
 
 
 def _global_cfg() -> Any:
-    from pcdet_trail.config import cfg
-
-    return cfg
+    return global_cfg
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -12,9 +12,10 @@ from typing import Any, NamedTuple, Optional, Union
 
 import torch
 
-from pcdet_trail.config import log_config_to_file
+from pcdet_trail.config import log_config_to_file, resolve_cfg_path
 from pcdet_trail.engine import dist as dist_utils
 from pcdet_trail.utils.common_utils import create_logger
+from pcdet_trail.utils.errors import ConfigError, MissingFileError, UsageError
 
 PathLike = Union[str, Path]
 
@@ -33,10 +34,10 @@ def select_device(requested: Optional[str], local_rank: int) -> torch.device:
     try:
         device = torch.device(requested)
     except RuntimeError:
-        raise ValueError(f"--device '{requested}': expected cpu, cuda or cuda:N") from None
+        raise UsageError(f"--device '{requested}': expected cpu, cuda or cuda:N") from None
     if device.type == "cuda":
         if not torch.cuda.is_available():
-            raise ValueError(f"--device {requested}: CUDA is not available on this machine (use --device cpu)")
+            raise UsageError(f"--device {requested}: CUDA is not available on this machine (use --device cpu)")
         if device.index is None:
             device = torch.device("cuda", local_rank % torch.cuda.device_count())
     return device
@@ -62,10 +63,10 @@ def per_process_batch_size(batch_size: Optional[int], cfg: Any, world_size: int)
     """`--batch_size` is the total over processes (must divide evenly); default BATCH_SIZE_PER_GPU."""
     if batch_size is None:
         if "OPTIMIZATION" not in cfg or "BATCH_SIZE_PER_GPU" not in cfg.OPTIMIZATION:
-            raise ValueError("no --batch_size given and OPTIMIZATION.BATCH_SIZE_PER_GPU is missing from the cfg")
+            raise ConfigError("no --batch_size given and OPTIMIZATION.BATCH_SIZE_PER_GPU is missing from the cfg")
         return int(cfg.OPTIMIZATION.BATCH_SIZE_PER_GPU)
     if batch_size <= 0 or batch_size % world_size != 0:
-        raise ValueError(f"--batch_size {batch_size} must be a positive multiple of the number of processes "
+        raise UsageError(f"--batch_size {batch_size} must be a positive multiple of the number of processes "
                          f"({world_size})")
     return batch_size // world_size
 
@@ -101,19 +102,12 @@ def log_run_header(logger: logging.Logger, args: argparse.Namespace, cfg: Any, c
 
 def copy_cfg_file(cfg_file: str, output_dir: Path) -> None:
     """Keep the cfg next to the run (OpenPCDet does `cp cfg_file output_dir`)."""
-    from pcdet_trail.config import ROOT_DIR
-
-    source = Path(cfg_file)
-    if not source.is_file():
-        for candidate in (ROOT_DIR / cfg_file, ROOT_DIR / "cfgs" / cfg_file):
-            if candidate.is_file():
-                source = candidate
-                break
-    if source.is_file():
+    source = resolve_cfg_path(cfg_file)
+    if source is not None:
         shutil.copyfile(source, output_dir / source.name)
 
 
 def require_file(path: Optional[str], flag: str) -> None:
     """FileNotFoundError naming the flag when a given path is not a file."""
     if path is not None and not Path(path).is_file():
-        raise FileNotFoundError(f"{flag} {path}: no such file")
+        raise MissingFileError(f"{flag} {path}: no such file")

@@ -16,6 +16,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import torch
 import torch.nn as nn
+from pcdet_trail.utils.errors import ConfigError
 
 BN_TYPES = (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d, nn.SyncBatchNorm)
 OPTIMIZERS = ("adam", "sgd", "adam_onecycle")
@@ -26,8 +27,8 @@ def _cfg_get(optim_cfg: Any, key: str, default: Any = None, required: bool = Fal
     if key in optim_cfg:
         return optim_cfg[key]
     if required:
-        raise ValueError(f"OPTIMIZATION.{key} is required for OPTIMIZATION.OPTIMIZER "
-                         f"'{optim_cfg.get('OPTIMIZER')}' but is missing from the cfg")
+        raise ConfigError(f"OPTIMIZATION.{key} is required for OPTIMIZATION.OPTIMIZER "
+                          f"'{optim_cfg.get('OPTIMIZER')}' but is missing from the cfg")
     return default
 
 
@@ -185,13 +186,13 @@ def build_optimizer(model: nn.Module, optim_cfg: Any) -> Optimizer:
     if name == "adam_onecycle":
         betas = tuple(float(b) for b in _cfg_get(optim_cfg, "BETAS", (0.9, 0.99)))
         if len(betas) != 2:
-            raise ValueError(f"OPTIMIZATION.BETAS must hold 2 numbers, got {list(betas)}")
+            raise ConfigError(f"OPTIMIZATION.BETAS must hold 2 numbers, got {list(betas)}")
 
         def adam(groups: List[Dict[str, Any]]) -> torch.optim.Optimizer:
             return torch.optim.Adam(groups, betas=betas)
 
         return OptimWrapper.create(adam, 3e-3, model, wd=wd, true_wd=True, bn_wd=True)
-    raise ValueError(f"OPTIMIZATION.OPTIMIZER '{name}' is not supported; expected one of {', '.join(OPTIMIZERS)}")
+    raise ConfigError(f"OPTIMIZATION.OPTIMIZER '{name}' is not supported; expected one of {', '.join(OPTIMIZERS)}")
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -211,9 +212,9 @@ class OneCycle:
     def __init__(self, optimizer: OptimWrapper, total_step: int, lr_max: float, moms: Sequence[float],
                  div_factor: float, pct_start: float):
         if total_step <= 0:
-            raise ValueError(f"OneCycle needs total_step > 0 (iterations per epoch x epochs), got {total_step}")
+            raise ConfigError(f"OneCycle needs total_step > 0 (iterations per epoch x epochs), got {total_step}")
         if not 0.0 < pct_start < 1.0:
-            raise ValueError(f"OPTIMIZATION.PCT_START must be in (0, 1), got {pct_start}")
+            raise ConfigError(f"OPTIMIZATION.PCT_START must be in (0, 1), got {pct_start}")
         self.optimizer = optimizer
         self.total_step = int(total_step)
         self.lr_max, self.div_factor, self.pct_start = float(lr_max), float(div_factor), float(pct_start)

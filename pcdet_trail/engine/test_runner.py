@@ -8,9 +8,12 @@ from typing import Any, Dict
 import numpy as np
 import torch
 
+from pcdet_trail.datasets import build_dataloader
 from pcdet_trail.engine.eval_utils import epoch_id_from_ckpt, eval_single_ckpt, repeat_eval_ckpt
 from pcdet_trail.engine.experiment import (experiment_dir, log_run_header, make_logger, per_process_batch_size,
                                            require_file, setup_run, timestamp)
+from pcdet_trail.models import build_network
+from pcdet_trail.utils.errors import MissingFileError, UsageError
 
 
 def eval_output_dir_for(cfg: Any, args: argparse.Namespace, output_dir: Path) -> Path:
@@ -27,7 +30,7 @@ def main(args: argparse.Namespace, cfg: Any) -> Dict[str, Any]:
     """Evaluate as OpenPCDet's test.py; returns {'eval': result dict or {epoch: result}, 'eval_dir'}."""
     np.random.seed(1024)
     if not args.eval_all and args.ckpt is None:
-        raise ValueError("test.py needs --ckpt FILE (or --eval_all to evaluate a checkpoint folder)")
+        raise UsageError("test.py needs --ckpt FILE (or --eval_all to evaluate a checkpoint folder)")
     require_file(args.ckpt if not args.eval_all else None, "--ckpt")
     require_file(args.pretrained_model, "--pretrained_model")
     ctx = setup_run(args, cfg)
@@ -39,10 +42,7 @@ def main(args: argparse.Namespace, cfg: Any) -> Dict[str, Any]:
     log_run_header(logger, args, cfg, ctx, args.batch_size)
     ckpt_dir = Path(args.ckpt_dir) if args.ckpt_dir is not None else output_dir / "ckpt"
     if args.eval_all and not ckpt_dir.is_dir():
-        raise FileNotFoundError(f"--eval_all: checkpoint folder {ckpt_dir} does not exist (set --ckpt_dir)")
-
-    from pcdet_trail.datasets import build_dataloader
-    from pcdet_trail.models import build_network
+        raise MissingFileError(f"--eval_all: checkpoint folder {ckpt_dir} does not exist (set --ckpt_dir)")
 
     test_set, test_loader, _ = build_dataloader(
         dataset_cfg=cfg.DATA_CONFIG, class_names=cfg.CLASS_NAMES, batch_size=args.batch_size,

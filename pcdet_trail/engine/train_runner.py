@@ -9,21 +9,21 @@ from typing import Any, Dict, Tuple
 
 import torch
 
+from pcdet_trail.datasets import build_dataloader
 from pcdet_trail.engine import dist as dist_utils
-from pcdet_trail.engine.checkpoint_check import check_checkpoint_matches, check_pretrained_overlap
 from pcdet_trail.engine.eval_utils import repeat_eval_ckpt
 from pcdet_trail.engine.experiment import (RunContext, copy_cfg_file, experiment_dir, log_run_header, make_logger,
                                            per_process_batch_size, require_file, setup_run, timestamp)
 from pcdet_trail.engine.optimization import build_optimizer, build_scheduler
 from pcdet_trail.engine.tb_logger import create_summary_writer
-from pcdet_trail.engine.train_utils import (TrainStats, load_with_optimizer, remove_stale_temp_files,
+from pcdet_trail.engine.train_utils import (TrainSettings, TrainStats, load_with_optimizer, remove_stale_temp_files,
                                             resume_from_latest, train_model)
+from pcdet_trail.models import build_network, model_fn_decorator
+from pcdet_trail.utils.checkpoint import check_checkpoint_matches, check_pretrained_overlap
 from pcdet_trail.utils.common_utils import set_random_seed
 
 
 def _build_data(cfg: Any, args: argparse.Namespace, ctx: RunContext, logger: logging.Logger, training: bool):
-    from pcdet_trail.datasets import build_dataloader
-
     return build_dataloader(
         dataset_cfg=cfg.DATA_CONFIG, class_names=cfg.CLASS_NAMES, batch_size=args.batch_size,
         dist=ctx.distributed, workers=args.workers, logger=logger, training=training,
@@ -33,8 +33,6 @@ def _build_data(cfg: Any, args: argparse.Namespace, ctx: RunContext, logger: log
 
 
 def _build_model(cfg: Any, args: argparse.Namespace, ctx: RunContext, dataset: Any, logger: logging.Logger):
-    from pcdet_trail.models import build_network
-
     model = build_network(model_cfg=cfg.MODEL, num_class=len(cfg.CLASS_NAMES), dataset=dataset)
     if args.sync_bn:
         if ctx.distributed:
@@ -109,27 +107,28 @@ def main(args: argparse.Namespace, cfg: Any) -> Dict[str, Any]:
     logger.info(f"**********************Start training {cfg.EXP_GROUP_PATH}/{cfg.TAG}({args.extra_tag})"
                 f"**********************")
     stats = TrainStats()
-    accumulated_iter = train_model(
-        model, optimizer, train_loader, model_func=_model_func(), lr_scheduler=lr_scheduler,
-        optim_cfg=cfg.OPTIMIZATION, start_epoch=start_epoch, total_epochs=args.epochs, start_iter=start_iter,
-        rank=ctx.rank, tb_log=tb_log, ckpt_save_dir=ckpt_dir, train_sampler=train_sampler,
-        lr_warmup_scheduler=lr_warmup_scheduler, ckpt_save_interval=args.ckpt_save_interval,
-        max_ckpt_save_num=args.max_ckpt_save_num, merge_all_iters_to_one_epoch=args.merge_all_iters_to_one_epoch,
-        use_amp=args.use_amp, use_logger_to_record=not args.use_tqdm_to_record, logger=logger,
-        logger_iter_interval=args.logger_iter_interval, ckpt_save_time_interval=args.ckpt_save_time_interval,
+    settings = TrainSettings(
+        optim_cfg=cfg.OPTIMIZATION, rank=ctx.rank, tb_log=tb_log, logger=logger, ckpt_save_dir=ckpt_dir,
+        ckpt_save_interval=args.ckpt_save_interval, max_ckpt_save_num=args.max_ckpt_save_num,
+        ckpt_save_time_interval=args.ckpt_save_time_interval,
+        merge_all_iters_to_one_epoch=args.merge_all_iters_to_one_epoch, use_amp=args.use_amp,
+        use_logger_to_record=not args.use_tqdm_to_record, logger_iter_interval=args.logger_iter_interval,
         show_gpu_stat=not args.wo_gpu_stat, stats=stats)
+    accumulated_iter = train_model(model, optimizer, train_loader, _model_func(), lr_scheduler, settings,
+                                   start_epoch=start_epoch, total_epochs=args.epochs, start_iter=start_iter,
+                                   train_sampler=train_sampler, lr_warmup_scheduler=lr_warmup_scheduler)
     if tb_log is not None:
         tb_log.close()
     if getattr(train_set, "use_shared_memory", False) and hasattr(train_set, "clean_shared_memory"):
         train_set.clean_shared_memory()
     logger.info(f"**********************End training {cfg.EXP_GROUP_PATH}/{cfg.TAG}({args.extra_tag})"
                 f"**********************\n\n\n")
-    results = _evaluate_after_training(model, cfg, args, ctx, output_dir, ckpt_dir, logger)
+    results = {}
+    if getattr(dist_utils.unwrap_model(model), "has_predictions", True):  # False: pre-training (TrailPretrain)
+        results = _evaluate_after_training(model, cfg, args, ctx, output_dir, ckpt_dir, logger)
     return {"model": model, "output_dir": output_dir, "accumulated_iter": accumulated_iter, "eval": results,
             "stats": stats}
 
 
 def _model_func():
-    from pcdet_trail.models import model_fn_decorator
-
     return model_fn_decorator()

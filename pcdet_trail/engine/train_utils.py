@@ -11,8 +11,9 @@ from __future__ import annotations
 import logging
 import math
 import time
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterable, List, Optional, Tuple, Union
+from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence, Tuple, Union
 
 import torch
 import tqdm
@@ -20,62 +21,18 @@ from torch.nn.utils import clip_grad_norm_
 
 from pcdet_trail.engine import dist as dist_utils
 from pcdet_trail.engine.optimization import current_lr
-from pcdet_trail.utils.checkpoint import CheckpointError, checkpoint_state, save_checkpoint
+from pcdet_trail.utils.checkpoint import (LATEST_CKPT_NAME, CheckpointError, checkpoint_state,  # noqa: F401
+                                         remove_stale_temp_files, resume_candidates, rotate_checkpoints,
+                                         save_checkpoint, save_epoch_checkpoint)
 from pcdet_trail.utils.common_utils import AverageMeter
+from pcdet_trail.utils.errors import ConfigError, NonFiniteLossError
 
 PathLike = Union[str, Path]
-EPOCH_CKPT_GLOB = "checkpoint_epoch_*.pth"
-LATEST_CKPT_NAME = "latest_model"
-
-
-class NonFiniteLossError(RuntimeError):
-    """The loss became NaN or inf; the message names the iteration and the loss terms."""
 
 
 # ----------------------------------------------------------------------------------------------------------
-# checkpoints: rotation and auto-resume
+# auto-resume (the checkpoint files themselves: pcdet_trail.utils.checkpoint)
 # ----------------------------------------------------------------------------------------------------------
-def _by_mtime(paths: Iterable[PathLike]) -> List[Path]:
-    """Oldest first (mtime in ns, then name, so ties are stable)."""
-    return sorted((Path(p) for p in paths), key=lambda p: (p.stat().st_mtime_ns, p.name))
-
-
-def rotate_checkpoints(ckpt_dir: PathLike, max_ckpt_save_num: int) -> List[Path]:
-    """Delete the oldest epoch checkpoints beyond the newest `max_ckpt_save_num`; returns the deleted paths."""
-    ckpt_list = _by_mtime(Path(ckpt_dir).glob(EPOCH_CKPT_GLOB))
-    removed = ckpt_list[:max(len(ckpt_list) - max(int(max_ckpt_save_num), 1), 0)]
-    for path in removed:
-        path.unlink(missing_ok=True)
-    return removed
-
-
-def save_epoch_checkpoint(model: torch.nn.Module, optimizer: Any, ckpt_dir: PathLike, trained_epoch: int,
-                          accumulated_iter: int, max_ckpt_save_num: int) -> Path:
-    """Write `checkpoint_epoch_<trained_epoch>.pth` (atomic), then drop the oldest beyond `max_ckpt_save_num`.
-
-    OpenPCDet deletes before writing; writing first means a failed save never costs an old checkpoint.
-    """
-    state = checkpoint_state(model, optimizer, trained_epoch, accumulated_iter)
-    path = save_checkpoint(state, filename=Path(ckpt_dir) / f"checkpoint_epoch_{trained_epoch}")
-    rotate_checkpoints(ckpt_dir, max_ckpt_save_num)
-    return path
-
-
-def remove_stale_temp_files(ckpt_dir: PathLike) -> List[Path]:
-    """Delete temporary files left by a run killed while saving (`.<name>.pth.tmp<pid>`); never a .pth."""
-    ckpt_dir = Path(ckpt_dir)
-    stale = [p for p in ckpt_dir.glob(".*.pth.tmp*") if p.is_file()] if ckpt_dir.is_dir() else []
-    for path in stale:
-        path.unlink(missing_ok=True)
-    return stale
-
-
-def resume_candidates(ckpt_dir: PathLike) -> List[Path]:
-    """Every `*.pth` in `ckpt_dir`, newest first (OpenPCDet's auto-resume order)."""
-    ckpt_dir = Path(ckpt_dir)
-    return list(reversed(_by_mtime(ckpt_dir.glob("*.pth")))) if ckpt_dir.is_dir() else []
-
-
 def resume_from_latest(model: torch.nn.Module, optimizer: Any, ckpt_dir: PathLike, to_cpu: bool = False,
                        logger: Optional[logging.Logger] = None) -> Tuple[int, int, Optional[Path]]:
     """Load the newest checkpoint of `ckpt_dir` that loads; returns (it, epoch, path) or (0, 0, None).
@@ -90,9 +47,9 @@ def resume_from_latest(model: torch.nn.Module, optimizer: Any, ckpt_dir: PathLik
     for path in candidates:
         try:
             it, epoch = load_with_optimizer(model, optimizer, path, to_cpu=to_cpu, logger=logger)
-        except (CheckpointError, ValueError, RuntimeError, KeyError) as err:
+        except CheckpointError as err:  # unreadable, or of another cfg / OPTIMIZATION: say which and why
             reason = str(err).splitlines()[0] if str(err) else type(err).__name__
-            logger.warning(f"auto-resume: skipping {path}: {reason}")
+            logger.warning(f"auto-resume: skipping {path}: {reason}; trying the next older checkpoint")
             continue
         logger.info(f"auto-resume: continuing from {path} (epoch {epoch}, iteration {it})")
         result = (it, epoch, path)
@@ -105,13 +62,9 @@ def resume_from_latest(model: torch.nn.Module, optimizer: Any, ckpt_dir: PathLik
 
 def load_with_optimizer(model: torch.nn.Module, optimizer: Any, filename: PathLike, to_cpu: bool = False,
                         logger: Optional[logging.Logger] = None, **load_kwargs: Any) -> Tuple[int, int]:
-    """`model.load_params_with_optimizer` with one-line errors naming the file; returns (it, epoch) as ints."""
-    try:
-        it, epoch = model.load_params_with_optimizer(str(filename), to_cpu=to_cpu, optimizer=optimizer, logger=logger,
-                                                     **load_kwargs)
-    except (ValueError, KeyError) as err:  # optimizer groups/params that do not fit this cfg
-        raise CheckpointError(f"checkpoint {filename}: optimizer state does not fit OPTIMIZATION of the cfg "
-                              f"({str(err).splitlines()[0] if str(err) else type(err).__name__})") from None
+    """`model.load_params_with_optimizer` (one-line `CheckpointError`s naming the file); returns (it, epoch) as ints."""
+    it, epoch = model.load_params_with_optimizer(str(filename), to_cpu=to_cpu, optimizer=optimizer, logger=logger,
+                                                 **load_kwargs)
     return int(it), int(epoch)
 
 
@@ -284,36 +237,75 @@ def _next_batch(dataloader_iter: Any, train_loader: Iterable) -> Tuple[Any, Dict
         return dataloader_iter, next(dataloader_iter)
 
 
-def train_one_epoch(model: torch.nn.Module, optimizer: Any, train_loader: Iterable, model_func: Callable,
-                    lr_scheduler: Any, accumulated_iter: int, optim_cfg: Any, rank: int, tbar: Optional[tqdm.tqdm],
-                    total_it_each_epoch: int, dataloader_iter: Optional[Any] = None, tb_log: Any = None,
-                    leave_pbar: bool = False, use_logger_to_record: bool = False,
-                    logger: Optional[logging.Logger] = None, logger_iter_interval: int = 50,
-                    cur_epoch: int = 0, total_epochs: int = 1, ckpt_save_dir: Optional[PathLike] = None,
-                    ckpt_save_time_interval: float = 300, show_gpu_stat: bool = False, use_amp: bool = False,
-                    stats: Optional[TrainStats] = None) -> int:
-    """Run the iterations left in this epoch; returns the new `accumulated_iter` (OpenPCDet's signature).
+@dataclass
+class TrainSettings:
+    """What `train_model` / `train_one_epoch` need besides the model, its data and the step counters: OpenPCDet's
+    keyword arguments of `tools/train_utils/train_utils.py`, with its defaults, in one object."""
+    optim_cfg: Any = field(default_factory=dict)  # cfg.OPTIMIZATION (GRAD_NORM_CLIP, WARMUP_EPOCH, ...)
+    rank: int = 0
+    tb_log: Any = None
+    logger: Optional[logging.Logger] = None
+    ckpt_save_dir: Optional[PathLike] = None
+    ckpt_save_interval: int = 1
+    max_ckpt_save_num: int = 50
+    ckpt_save_time_interval: float = 300
+    merge_all_iters_to_one_epoch: bool = False
+    use_amp: bool = False
+    use_logger_to_record: bool = False
+    logger_iter_interval: int = 50
+    show_gpu_stat: bool = False
+    stats: Optional[TrainStats] = None
 
+
+_SETTING_NAMES = {f.name for f in fields(TrainSettings)}
+_EPOCH_ARGS = ("tbar", "total_it_each_epoch", "dataloader_iter", "leave_pbar", "cur_epoch", "total_epochs")
+
+
+def _settings_from(settings: Any, kwargs: Dict[str, Any], func: str,
+                   extra: Sequence[str] = ()) -> Tuple[TrainSettings, Dict[str, Any]]:
+    """(TrainSettings, the `extra` keywords): `settings` may be a TrainSettings or, as in OpenPCDet's positional
+    calls, the optim_cfg; OpenPCDet-style keywords override its fields. An unknown keyword is a TypeError."""
+    unknown = [k for k in kwargs if k not in _SETTING_NAMES and k not in extra]
+    if unknown:
+        raise TypeError(f"{func}() got an unexpected keyword argument '{unknown[0]}'")
+    base = settings if isinstance(settings, TrainSettings) else TrainSettings(
+        optim_cfg=settings if settings is not None else {})
+    base = replace(base, **{k: v for k, v in kwargs.items() if k in _SETTING_NAMES})
+    return base, {k: v for k, v in kwargs.items() if k in extra}
+
+
+def train_one_epoch(model: torch.nn.Module, optimizer: Any, train_loader: Iterable, model_func: Callable,
+                    lr_scheduler: Any, accumulated_iter: int, settings: Any = None, **openpcdet_kwargs: Any) -> int:
+    """Run the iterations left in this epoch; returns the new `accumulated_iter`.
+
+    `settings`: a `TrainSettings` (or OpenPCDet's positional `optim_cfg`); OpenPCDet's keywords (`rank=`,
+    `tb_log=`, `ckpt_save_dir=`, ...) override its fields, and the epoch's own: `total_it_each_epoch`
+    (default `len(train_loader)`), `cur_epoch`, `total_epochs`, `tbar`, `leave_pbar`, `dataloader_iter`.
     Resuming mid-epoch (from `latest_model.pth`) continues at `accumulated_iter % total_it_each_epoch`.
     """
-    logger = logger or logging.getLogger("pcdet_trail")
+    opts, epoch_args = _settings_from(settings, openpcdet_kwargs, "train_one_epoch", _EPOCH_ARGS)
+    total_it_each_epoch = epoch_args.get("total_it_each_epoch") or len(train_loader)
+    cur_epoch, total_epochs = epoch_args.get("cur_epoch", 0), epoch_args.get("total_epochs", 1)
+    logger = opts.logger or logging.getLogger("pcdet_trail")
     device = next(dist_utils.unwrap_model(model).parameters()).device
-    amp = AmpContext(device, use_amp, optim_cfg.get("LOSS_SCALE_FP16", 2.0 ** 16))
+    amp = AmpContext(device, opts.use_amp, opts.optim_cfg.get("LOSS_SCALE_FP16", 2.0 ** 16))
+    dataloader_iter = epoch_args.get("dataloader_iter")
     if dataloader_iter is None or total_it_each_epoch == len(train_loader):
         dataloader_iter = iter(train_loader)
-    stats = stats if stats is not None else TrainStats()
+    stats = opts.stats if opts.stats is not None else TrainStats()
     start_it = accumulated_iter % total_it_each_epoch
     reporter = None
-    if rank == 0:
-        reporter = EpochReporter(stats, total_it_each_epoch, start_it, cur_epoch, total_epochs, tbar, tb_log, logger,
-                                 leave_pbar, use_logger_to_record, logger_iter_interval, show_gpu_stat)
+    if opts.rank == 0:
+        reporter = EpochReporter(stats, total_it_each_epoch, start_it, cur_epoch, total_epochs,
+                                 epoch_args.get("tbar"), opts.tb_log, logger, epoch_args.get("leave_pbar", False),
+                                 opts.use_logger_to_record, opts.logger_iter_interval, opts.show_gpu_stat)
     end = time.time()
     for cur_it in range(start_it, total_it_each_epoch):
         dataloader_iter, batch = _next_batch(dataloader_iter, train_loader)
         data_timer = time.time()
         lr_scheduler.step(accumulated_iter)
         cur_lr = current_lr(optimizer)
-        loss, terms, disp_dict = train_step(model, optimizer, batch, model_func, optim_cfg, amp, accumulated_iter,
+        loss, terms, disp_dict = train_step(model, optimizer, batch, model_func, opts.optim_cfg, amp, accumulated_iter,
                                             cur_epoch, cur_it, logger)
         if loss is None:
             stats.skipped.append(accumulated_iter)
@@ -325,9 +317,9 @@ def train_one_epoch(model: torch.nn.Module, optimizer: Any, train_loader: Iterab
             continue
         stats.update(*timings)
         reporter.report(cur_it, accumulated_iter, loss, cur_lr, terms, disp_dict, batch.get("batch_size"), device)
-        if ckpt_save_dir is not None and reporter.latest_due(ckpt_save_time_interval):
+        if opts.ckpt_save_dir is not None and reporter.latest_due(opts.ckpt_save_time_interval):
             path = save_checkpoint(checkpoint_state(model, optimizer, cur_epoch, accumulated_iter),
-                                   filename=Path(ckpt_save_dir) / LATEST_CKPT_NAME)
+                                   filename=Path(opts.ckpt_save_dir) / LATEST_CKPT_NAME)
             logger.info(f"Save latest model to {path}")
     if reporter is not None:
         reporter.close()
@@ -338,47 +330,45 @@ def train_one_epoch(model: torch.nn.Module, optimizer: Any, train_loader: Iterab
 # all epochs
 # ----------------------------------------------------------------------------------------------------------
 def train_model(model: torch.nn.Module, optimizer: Any, train_loader: Any, model_func: Callable, lr_scheduler: Any,
-                optim_cfg: Any, start_epoch: int, total_epochs: int, start_iter: int, rank: int, tb_log: Any,
-                ckpt_save_dir: PathLike, train_sampler: Any = None, lr_warmup_scheduler: Any = None,
-                ckpt_save_interval: int = 1, max_ckpt_save_num: int = 50, merge_all_iters_to_one_epoch: bool = False,
-                use_amp: bool = False, use_logger_to_record: bool = False, logger: Optional[logging.Logger] = None,
-                logger_iter_interval: int = 50, ckpt_save_time_interval: float = 300, show_gpu_stat: bool = False,
-                stats: Optional[TrainStats] = None) -> int:
+                settings: Any = None, start_epoch: int = 0, total_epochs: int = 1, start_iter: int = 0, *,
+                train_sampler: Any = None, lr_warmup_scheduler: Any = None, **openpcdet_kwargs: Any) -> int:
     """Train epochs `start_epoch .. total_epochs-1`; rank 0 saves `checkpoint_epoch_<n>.pth` every
-    `ckpt_save_interval` epochs, keeping `max_ckpt_save_num`. Returns the final `accumulated_iter`."""
-    logger = logger or logging.getLogger("pcdet_trail")
-    ckpt_save_dir = Path(ckpt_save_dir)
+    `ckpt_save_interval` epochs, keeping `max_ckpt_save_num`. Returns the final `accumulated_iter`.
+
+    `settings`: a `TrainSettings` (or OpenPCDet's positional `optim_cfg`); OpenPCDet's keywords (`rank=`,
+    `tb_log=`, `ckpt_save_dir=`, ...) override its fields, so `tools/train.py`-style calls work unchanged."""
+    opts, _ = _settings_from(settings, openpcdet_kwargs, "train_model")
+    if opts.ckpt_save_dir is None:
+        raise TypeError("train_model() needs ckpt_save_dir (in TrainSettings or as a keyword)")
+    logger = opts.logger or logging.getLogger("pcdet_trail")
+    opts = replace(opts, logger=logger, ckpt_save_dir=Path(opts.ckpt_save_dir))
     accumulated_iter = int(start_iter)
     total_it_each_epoch = len(train_loader)
-    if merge_all_iters_to_one_epoch:
+    if opts.merge_all_iters_to_one_epoch:
         if not hasattr(train_loader.dataset, "merge_all_iters_to_one_epoch"):
-            raise ValueError("--merge_all_iters_to_one_epoch: the dataset has no merge_all_iters_to_one_epoch()")
+            raise ConfigError("--merge_all_iters_to_one_epoch: the dataset has no merge_all_iters_to_one_epoch()")
         train_loader.dataset.merge_all_iters_to_one_epoch(merge=True, epochs=total_epochs)
         total_it_each_epoch = len(train_loader) // max(total_epochs, 1)
     if total_it_each_epoch == 0:
-        raise ValueError("the training dataloader is empty (0 iterations per epoch): "
-                         "check DATA_CONFIG and --batch_size")
-    dataloader_iter = iter(train_loader) if merge_all_iters_to_one_epoch else None
-    with tqdm.trange(start_epoch, total_epochs, desc="epochs", dynamic_ncols=True, leave=(rank == 0),
-                     disable=(rank != 0)) as tbar:
+        raise ConfigError("the training dataloader is empty (0 iterations per epoch): "
+                          "check DATA_CONFIG and --batch_size")
+    dataloader_iter = iter(train_loader) if opts.merge_all_iters_to_one_epoch else None
+    with tqdm.trange(start_epoch, total_epochs, desc="epochs", dynamic_ncols=True, leave=(opts.rank == 0),
+                     disable=(opts.rank != 0)) as tbar:
         for cur_epoch in tbar:
             if train_sampler is not None and hasattr(train_sampler, "set_epoch"):
                 train_sampler.set_epoch(cur_epoch)
-            warming_up = lr_warmup_scheduler is not None and cur_epoch < optim_cfg.get("WARMUP_EPOCH", 0)
+            warming_up = lr_warmup_scheduler is not None and cur_epoch < opts.optim_cfg.get("WARMUP_EPOCH", 0)
             accumulated_iter = train_one_epoch(
-                model, optimizer, train_loader, model_func,
-                lr_scheduler=lr_warmup_scheduler if warming_up else lr_scheduler,
-                accumulated_iter=accumulated_iter, optim_cfg=optim_cfg, rank=rank, tbar=tbar, tb_log=tb_log,
-                leave_pbar=(cur_epoch + 1 == total_epochs), total_it_each_epoch=total_it_each_epoch,
-                dataloader_iter=dataloader_iter, cur_epoch=cur_epoch, total_epochs=total_epochs,
-                use_logger_to_record=use_logger_to_record, logger=logger, logger_iter_interval=logger_iter_interval,
-                ckpt_save_dir=ckpt_save_dir, ckpt_save_time_interval=ckpt_save_time_interval,
-                show_gpu_stat=show_gpu_stat, use_amp=use_amp, stats=stats)
+                model, optimizer, train_loader, model_func, lr_warmup_scheduler if warming_up else lr_scheduler,
+                accumulated_iter, opts, tbar=tbar, leave_pbar=(cur_epoch + 1 == total_epochs),
+                total_it_each_epoch=total_it_each_epoch, dataloader_iter=dataloader_iter, cur_epoch=cur_epoch,
+                total_epochs=total_epochs)
             trained_epoch = cur_epoch + 1
-            if trained_epoch % ckpt_save_interval == 0 and rank == 0:
-                path = save_epoch_checkpoint(model, optimizer, ckpt_save_dir, trained_epoch, accumulated_iter,
-                                             max_ckpt_save_num)
+            if trained_epoch % opts.ckpt_save_interval == 0 and opts.rank == 0:
+                path = save_epoch_checkpoint(model, optimizer, opts.ckpt_save_dir, trained_epoch, accumulated_iter,
+                                             opts.max_ckpt_save_num)
                 logger.info(f"Save checkpoint of epoch {trained_epoch} (iteration {accumulated_iter}) to {path}")
-            if tb_log is not None and hasattr(tb_log, "flush"):
-                tb_log.flush()
+            if opts.tb_log is not None and hasattr(opts.tb_log, "flush"):
+                opts.tb_log.flush()
     return accumulated_iter

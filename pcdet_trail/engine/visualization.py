@@ -1,5 +1,6 @@
-"""PNG figures with matplotlib's Agg backend: bird's-eye views of predictions against ground truth, and the
-training loss curve read back from the TensorBoard event files.
+"""PNG figures with matplotlib's Agg backend: bird's-eye views of predictions against ground truth (one model,
+or several side by side: `save_bev_comparison`), the training loss curve read back from the scalar logs, and AP
+bars of several models (`save_ap_bars`).
 
 CLI (used by scripts/quickstart.sh after training):
   python -m pcdet_trail.engine.visualization --cfg_file CFG --result_pkl .../result.pkl \
@@ -8,7 +9,6 @@ CLI (used by scripts/quickstart.sh after training):
 from __future__ import annotations
 
 import argparse
-import pickle
 import sys
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple, Union
@@ -20,6 +20,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from pcdet_trail.utils.box_utils import boxes_to_corners_3d  # noqa: E402
+from pcdet_trail.utils.errors import DatasetError  # noqa: E402
+from pcdet_trail.utils.pickle_io import load_pickle  # noqa: E402
 
 PathLike = Union[str, Path]
 CLASS_COLORS = ("tab:red", "tab:blue", "tab:orange", "tab:purple", "tab:brown", "tab:pink")
@@ -104,7 +106,7 @@ def save_loss_curve(path: PathLike, scalars: Dict[str, List[Tuple[int, float]]],
     """Loss against iteration (raw and moving average) for each tag present; returns the PNG path."""
     present = [t for t in tags if scalars.get(t)]
     if not present:
-        raise ValueError(f"no scalars for {', '.join(tags)} in the event files (known: {', '.join(sorted(scalars))})")
+        raise DatasetError(f"no scalars for {', '.join(tags)} in the scalar log (known: {', '.join(sorted(scalars))})")
     fig, ax = plt.subplots(figsize=(8, 4.5), dpi=110)
     try:
         for tag in present:
@@ -152,6 +154,96 @@ def save_prediction_frames(dataset, det_annos: Sequence[dict], out_dir: PathLike
     return paths
 
 
+def save_ap_bars(path: PathLike, ap_by_model: Dict[str, Dict[Tuple[str, str], float]],
+                 classes: Sequence[str], difficulties: Sequence[str] = ("easy", "moderate", "hard"),
+                 title: str = "3D AP (R40)") -> Path:
+    """Grouped bars: one group per (class, difficulty), one bar per model; `ap_by_model[model][(cls, diff)]`
+    is an AP in percent (missing entries are drawn as 0 and marked n/a). Returns the PNG path."""
+    if not ap_by_model:
+        raise ValueError("save_ap_bars: no model results to draw")
+    groups = [(c, d) for c in classes for d in difficulties]
+    models = list(ap_by_model)
+    width = 0.8 / len(models)
+    fig, ax = plt.subplots(figsize=(max(8.0, 0.8 * len(groups)), 4.5), dpi=110)
+    try:
+        x = np.arange(len(groups))
+        for m, model in enumerate(models):
+            values = [ap_by_model[model].get(g) for g in groups]
+            heights = [0.0 if v is None or not np.isfinite(v) else v for v in values]
+            bars = ax.bar(x + (m - (len(models) - 1) / 2) * width, heights, width, label=model)
+            for bar, v in zip(bars, values):
+                ax.text(bar.get_x() + bar.get_width() / 2, bar.get_height() + 0.5,
+                        "n/a" if v is None or not np.isfinite(v) else f"{v:.1f}", ha="center", va="bottom",
+                        fontsize=7, rotation=90)
+        ax.set_xticks(x)
+        ax.set_xticklabels([f"{c}\n{d}" for c, d in groups], fontsize=8)
+        ax.set_ylabel("AP (%)")
+        ax.set_ylim(0, max(10.0, 1.25 * max([0.0] + [v for r in ap_by_model.values() for v in r.values()
+                                                     if v is not None and np.isfinite(v)])))
+        ax.set_title(title)
+        ax.grid(axis="y", alpha=0.3)
+        ax.legend(fontsize=8)
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, bbox_inches="tight")
+    finally:
+        plt.close(fig)
+    return path
+
+
+def save_bev_comparison(path: PathLike, points: Optional[np.ndarray], gt_boxes: Optional[np.ndarray],
+                        preds: Dict[str, Tuple[np.ndarray, Sequence[int]]], class_names: Sequence[str],
+                        pc_range: Optional[Sequence[float]] = None, title: Optional[str] = None) -> Path:
+    """Side-by-side bird's-eye views of one frame, one panel per model: the same points and ground truth
+    against `preds[model] = (boxes (M, 7), labels (M,))`. Returns the PNG path."""
+    if not preds:
+        raise ValueError("save_bev_comparison: no model predictions to draw")
+    fig, axes = plt.subplots(1, len(preds), figsize=(6.5 * len(preds), 6.5), dpi=100, squeeze=False)
+    try:
+        for ax, (model, (boxes, labels)) in zip(axes[0], preds.items()):
+            draw_bev(ax, points, gt_boxes, boxes, labels, class_names, pc_range)
+            ax.set_title(f"{model}: {len(boxes)} predictions")
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(loc="upper right", fontsize=7)
+        if title:
+            fig.suptitle(title)
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, bbox_inches="tight")
+    finally:
+        plt.close(fig)
+    return path
+
+
+def _kept_predictions(anno: dict, names: Sequence[str], score_thresh: float) -> Tuple[np.ndarray, List[int]]:
+    keep = np.asarray(anno.get("score", np.zeros(0))) >= score_thresh
+    boxes = np.asarray(anno.get("boxes_lidar", np.zeros((0, 7)))).reshape(-1, 7)[keep]
+    labels = [list(names).index(n) + 1 if n in names else 0 for n in np.asarray(anno.get("name", []))[keep]]
+    return boxes, labels
+
+
+def save_comparison_frames(dataset, annos_by_model: Dict[str, Sequence[dict]], out_dir: PathLike,
+                           num_frames: int = 4, score_thresh: float = 0.3) -> List[Path]:
+    """`bev_compare_<frame>.png` for the first `num_frames` frames: each model's predictions (result.pkl
+    annos, matched by frame_id) scoring at least `score_thresh` against the dataset's ground truth."""
+    names = list(dataset.class_names)
+    by_model = {m: {str(a.get("frame_id")): a for a in annos} for m, annos in annos_by_model.items()}
+    paths = []
+    for index in range(min(num_frames, len(dataset))):
+        sample = dataset[index]
+        if sample is None:
+            continue
+        frame_id = str(sample.get("frame_id", index))
+        gt = sample.get("gt_boxes")
+        preds = {m: _kept_predictions(annos.get(frame_id, {}), names, score_thresh) for m, annos in by_model.items()}
+        paths.append(save_bev_comparison(
+            Path(out_dir) / f"bev_compare_{frame_id}.png", sample.get("points"),
+            None if gt is None else gt[:, :7], preds, names, getattr(dataset, "point_cloud_range", None),
+            title=f"frame {frame_id}: predictions with score >= {score_thresh:g} against "
+                  f"{0 if gt is None else len(gt)} ground-truth boxes (green, dashed)"))
+    return paths
+
+
 def _parse_args(argv: Optional[Sequence[str]]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description="BEV PNGs of predictions vs ground truth, and the loss curve")
     parser.add_argument("--cfg_file", type=str, required=True)
@@ -171,11 +263,7 @@ def main(argv: Optional[Sequence[str]] = None) -> List[Path]:
     args = _parse_args(argv)
     import_plugins()
     cfg = load_cfg(args.cfg_file, args.set_cfgs, reset_global_cfg())
-    result_pkl = Path(args.result_pkl)
-    if not result_pkl.is_file():
-        raise FileNotFoundError(f"--result_pkl {result_pkl}: no such file")
-    with open(result_pkl, "rb") as f:
-        det_annos = pickle.load(f)
+    det_annos = load_pickle(args.result_pkl, list, what="--result_pkl")
     from pcdet_trail.datasets import build_dataloader
 
     dataset, _, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=1, dist=False, workers=0,

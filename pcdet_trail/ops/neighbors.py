@@ -9,16 +9,18 @@ Semantics follow OpenPCDet's CUDA kernels, with squared distances evaluated in f
   fewer than k points are padded with index 0 and d^2 = inf.
 
 Backends: CPU tensors use a numba-compiled uniform-grid search (ball query) and scipy's cKDTree (kNN);
-other devices use exact brute force in torch, chunked over the queries to keep temporaries small.
+other devices (and ball query on a CPU without numba, see `ops._numba`) use exact brute force in torch,
+chunked over the queries to keep temporaries small.
 """
 from __future__ import annotations
 
 from typing import Tuple
 
-import numba
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
+
+from ._numba import njit, use_kernels
 
 _CHUNK_ELEMENTS = 1 << 22  # queries x points per brute-force chunk
 _KNN_EXTRA = 2  # extra tree candidates re-ranked in float32 so ties resolve like the kernels
@@ -76,14 +78,14 @@ def ball_query_torch(points: torch.Tensor, centres: torch.Tensor, radius: float,
     return idx, count
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _cell_of(p0: float, p1: float, p2: float, origin: np.ndarray, cell: float):
     """Integer grid cell (ix, iy, iz) of a point."""
     return (np.int64(np.floor((p0 - origin[0]) / cell)), np.int64(np.floor((p1 - origin[1]) / cell)),
             np.int64(np.floor((p2 - origin[2]) / cell)))
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _ball_query_grid(points: np.ndarray, centres: np.ndarray, r2: np.float32, nsample: int,
                      origin: np.ndarray, cell: float, dims: np.ndarray):
     """Ball query through a uniform grid of cell >= radius; points/centres (N, 3)/(M, 3) float32."""
@@ -132,7 +134,11 @@ def _ball_query_grid(points: np.ndarray, centres: np.ndarray, r2: np.float32, ns
 
 def ball_query_cpu(points: torch.Tensor, centres: torch.Tensor, radius: float,
                    nsample: int) -> Tuple[torch.Tensor, torch.Tensor]:
-    """Grid ball query with numba on CPU tensors: (idx (M, nsample) long, count (M,) long)."""
+    """Grid ball query with numba on CPU tensors: (idx (M, nsample) long, count (M,) long).
+
+    Without numba it runs `ball_query_torch` (same result)."""
+    if not use_kernels(points.device):
+        return ball_query_torch(points, centres, radius, nsample)
     if points.shape[0] == 0 or centres.shape[0] == 0 or radius <= 0:
         return (torch.zeros((centres.shape[0], nsample), dtype=torch.long),
                 torch.zeros(centres.shape[0], dtype=torch.long))

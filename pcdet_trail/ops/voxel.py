@@ -9,15 +9,16 @@ Semantics (those of spconv's CPU `point_to_voxel_static`, output identical, orde
 * indices are `[z, y, x]` int32.
 
 The CPU runs a serial numba loop (spconv's algorithm, with a hash table in place of its dense grid);
-other devices run an equivalent sort-based torch path.
+other devices, and the CPU when numba is missing (`ops._numba`), run an equivalent sort-based torch path.
 """
 from __future__ import annotations
 
 from typing import List, Sequence, Tuple
 
-import numba
 import numpy as np
 import torch
+
+from ._numba import njit, use_kernels
 
 _EMPTY = np.int64(-1)
 _FIB = np.uint64(11400714819323198485)  # Fibonacci hashing multiplier
@@ -28,7 +29,7 @@ def _round_half_away(x: np.float32) -> int:
     return int(np.sign(x) * np.floor(np.abs(x) + np.float32(0.5)))
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _voxelize_kernel(points, vsize, lower, grid, max_voxels, max_points):
     """points (N, C); vsize/lower (3,) zyx in the points' dtype; grid (3,) zyx int64."""
     n, num_features = points.shape
@@ -169,7 +170,7 @@ class PointToVoxel:
         with torch.no_grad():
             vsize = torch.tensor(self.vsize, dtype=torch.float32).to(pc.dtype)
             lower = torch.tensor(self.coors_range[:3], dtype=torch.float32).to(pc.dtype)
-            if pc.device.type == "cpu":
+            if use_kernels(pc.device):
                 outputs = _voxelize_kernel(pc.contiguous().numpy(), vsize.numpy(), lower.numpy(),
                                            np.array(self.grid_size, dtype=np.int64), self.max_num_voxels,
                                            self.max_num_points_per_voxel)

@@ -10,6 +10,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 import torch
+from pcdet_trail.utils.errors import ConfigError
 
 
 def _split_box(boxes: torch.Tensor):
@@ -125,11 +126,12 @@ class PointResidualCoder(object):
         self.use_mean_size = use_mean_size
         if self.use_mean_size:
             if mean_size is None:
-                raise ValueError("PointResidualCoder: use_mean_size=True needs BOX_CODER_CONFIG.mean_size "
-                                 "(one [dx, dy, dz] per class)")
+                raise ConfigError("PointResidualCoder: use_mean_size=True needs BOX_CODER_CONFIG.mean_size "
+                                  "(one [dx, dy, dz] per class)")
             self.mean_size = torch.from_numpy(np.array(mean_size, dtype=np.float32))  # (num_class, 3)
             if self.mean_size.ndim != 2 or self.mean_size.shape[1] != 3 or self.mean_size.min() <= 0:
-                raise ValueError(f"PointResidualCoder: mean_size must be positive [[dx, dy, dz], ...], got {mean_size}")
+                raise ConfigError(f"PointResidualCoder: mean_size must be positive [[dx, dy, dz], ...], "
+                                  f"got {mean_size}")
 
     def _class_sizes(self, classes: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
         """(N,) 1-based classes -> (N, 3) mean sizes on the device of `like`."""

@@ -16,7 +16,7 @@ from .common_utils import ArrayLike
 
 
 def boxes_to_corners_3d(boxes3d: ArrayLike) -> ArrayLike:
-    """(N, 7) LiDAR boxes -> (N, 8, 3) corners, 0-3 the bottom face and 4-7 the top (facts §5.1)::
+    """(N, 7) LiDAR boxes -> (N, 8, 3) corners, 0-3 the bottom face and 4-7 the top (`pcdet/utils/box_utils.py`)::
 
             7 -------- 4
            /|         /|
@@ -35,6 +35,23 @@ def boxes_to_corners_3d(boxes3d: ArrayLike) -> ArrayLike:
     corners3d = common_utils.rotate_points_along_z(corners3d, boxes[:, 6]).view(-1, 8, 3)
     corners3d = corners3d + boxes[:, None, 0:3]
     return corners3d.numpy() if is_numpy else corners3d
+
+
+def in_hull(p: np.ndarray, hull) -> np.ndarray:
+    """(N,) bool: points p (N, K) inside the convex hull of `hull` (M, K) corners, or of a prebuilt
+    `scipy.spatial.Delaunay`; a point on a face counts as inside (scipy's default tolerance).
+
+    The count OpenPCDet writes into KITTI infos as `num_points_in_gt` (`pcdet/utils/box_utils.py`); a
+    degenerate hull (flat box) contains nothing.
+    """
+    from scipy.spatial import Delaunay, QhullError
+
+    p = np.asarray(p)
+    try:
+        triangulation = hull if isinstance(hull, Delaunay) else Delaunay(np.asarray(hull))
+    except QhullError:
+        return np.zeros(p.shape[0], dtype=bool)
+    return triangulation.find_simplex(p) >= 0
 
 
 def mask_boxes_outside_range_numpy(boxes: np.ndarray, limit_range: Sequence[float], min_num_corners: int = 1,

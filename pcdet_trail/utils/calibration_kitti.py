@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Dict, Tuple, Union
 
 import numpy as np
+from pcdet_trail.utils.errors import DatasetError, MissingFileError
 
 CALIB_SHAPES = {"P2": (3, 4), "P3": (3, 4), "R0_rect": (3, 3), "Tr_velo_to_cam": (3, 4)}
 
@@ -26,7 +27,7 @@ def _parse_calib_lines(lines: list, calib_file: Union[str, Path]) -> Dict[str, n
         try:
             values[name] = np.array([float(t) for t in tokens[1:]], dtype=np.float32)
         except ValueError:
-            raise ValueError(f"calib file {calib_file}:{line_no}: non-numeric value in '{name}' line") from None
+            raise DatasetError(f"calib file {calib_file}:{line_no}: non-numeric value in '{name}' line") from None
     return values
 
 
@@ -34,16 +35,16 @@ def get_calib_from_file(calib_file: Union[str, Path]) -> Dict[str, np.ndarray]:
     """Read a KITTI `calib/<id>.txt` into {'P2', 'P3', 'R0', 'Tr_velo2cam'} (OpenPCDet's keys)."""
     calib_file = Path(calib_file)
     if not calib_file.is_file():
-        raise FileNotFoundError(f"KITTI calib file not found: {calib_file} (expected calib/<id>.txt)")
+        raise MissingFileError(f"KITTI calib file not found: {calib_file} (expected calib/<id>.txt)")
     with open(calib_file, "r") as f:
         values = _parse_calib_lines(f.readlines(), calib_file)
     for name, shape in CALIB_SHAPES.items():
         if name not in values:
-            raise ValueError(f"calib file {calib_file}: missing '{name}' line "
-                             f"(expected KITTI lines P0..P3, R0_rect, Tr_velo_to_cam)")
+            raise DatasetError(f"calib file {calib_file}: missing '{name}' line "
+                               f"(expected KITTI lines P0..P3, R0_rect, Tr_velo_to_cam)")
         if values[name].size != shape[0] * shape[1]:
-            raise ValueError(f"calib file {calib_file}: '{name}' has {values[name].size} values, "
-                             f"expected {shape[0] * shape[1]}")
+            raise DatasetError(f"calib file {calib_file}: '{name}' has {values[name].size} values, "
+                               f"expected {shape[0] * shape[1]}")
     return {"P2": values["P2"].reshape(3, 4), "P3": values["P3"].reshape(3, 4),
             "R0": values["R0_rect"].reshape(3, 3), "Tr_velo2cam": values["Tr_velo_to_cam"].reshape(3, 4)}
 
@@ -135,7 +136,8 @@ class Calibration:
         return boxes, boxes_corner
 
     def to_info_dict(self) -> Dict[str, np.ndarray]:
-        """The 4x4 matrices stored in `kitti_infos_*.pkl` under 'calib' (facts §5.3), in OpenPCDet's dtypes:
+        """The 4x4 matrices stored in `kitti_infos_*.pkl` under 'calib' (as OpenPCDet's `kitti_dataset.py`
+        `get_infos` writes them), in OpenPCDet's dtypes:
         P2 and Tr_velo_to_cam float64 (padded with a float64 row), R0_rect float32."""
         bottom = np.array([[0.0, 0.0, 0.0, 1.0]])
         p2 = np.concatenate([self.P2, bottom], axis=0)

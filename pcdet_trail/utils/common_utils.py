@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import logging
 import os
+import pickle
 import random
 import sys
 from pathlib import Path
@@ -147,8 +148,6 @@ def atomic_write_bytes(path: Union[str, Path], data: bytes) -> None:
 
 def atomic_pickle_dump(obj: Any, path: Union[str, Path]) -> None:
     """pickle.dump through a temporary file and a rename (info files are never half-written)."""
-    import pickle
-
     atomic_write_bytes(path, pickle.dumps(obj))
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import List, Optional, Union
 
 import numpy as np
+from pcdet_trail.utils.errors import DatasetError, MissingFileError
 
 KITTI_CLASSES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc", "DontCare")
 
@@ -25,13 +26,14 @@ class Object3d:
     def __init__(self, line: str):
         label = line.strip().split()
         if len(label) not in (15, 16):
-            raise ValueError(f"label line has {len(label)} fields, expected 15 (or 16 with a score): '{line.strip()}'")
+            raise DatasetError(f"label line has {len(label)} fields, expected 15 (or 16 with a score): "
+                               f"'{line.strip()}'")
         if label[0] not in KITTI_CLASSES:
-            raise ValueError(f"unknown KITTI class '{label[0]}', expected one of {', '.join(KITTI_CLASSES)}")
+            raise DatasetError(f"unknown KITTI class '{label[0]}', expected one of {', '.join(KITTI_CLASSES)}")
         try:
             values = [float(v) for v in label[1:]]
         except ValueError:
-            raise ValueError(f"label line has a non-numeric field: '{line.strip()}'") from None
+            raise DatasetError(f"label line has a non-numeric field: '{line.strip()}'") from None
         self.src = line
         self.cls_type = label[0]
         self.cls_id = cls_type_to_id(self.cls_type)
@@ -48,7 +50,8 @@ class Object3d:
         self.level = self.get_kitti_obj_level()
 
     def get_kitti_obj_level(self) -> int:
-        """KITTI difficulty from the 2D box height (y2 - y1 + 1), truncation and occlusion (facts §5.2)."""
+        """KITTI difficulty from the 2D box height (y2 - y1 + 1), truncation and occlusion
+        (`pcdet/utils/object3d_kitti.py`)."""
         height = float(self.box2d[3]) - float(self.box2d[1]) + 1
         if height >= 40 and self.truncation <= 0.15 and self.occlusion <= 0:
             self.level_str = "Easy"
@@ -90,7 +93,7 @@ def get_objects_from_label(label_file: Union[str, Path]) -> List[Object3d]:
     """Parse a `label_2/<id>.txt`; errors name the file and the line."""
     label_file = Path(label_file)
     if not label_file.is_file():
-        raise FileNotFoundError(f"KITTI label file not found: {label_file} (expected label_2/<id>.txt)")
+        raise MissingFileError(f"KITTI label file not found: {label_file} (expected label_2/<id>.txt)")
     with open(label_file, "r") as f:
         lines = f.readlines()
     objects = []
@@ -100,5 +103,5 @@ def get_objects_from_label(label_file: Union[str, Path]) -> List[Object3d]:
         try:
             objects.append(Object3d(line))
         except ValueError as err:
-            raise ValueError(f"label file {label_file}:{line_no}: {err}") from None
+            raise DatasetError(f"label file {label_file}:{line_no}: {err}") from None
     return objects

@@ -4,12 +4,7 @@ from __future__ import annotations
 
 from typing import Any, Callable, Dict, Optional, Type
 
-
-class UnknownNameError(KeyError):
-    """A cfg `NAME` that no registry knows; the message lists the known names."""
-
-    def __str__(self) -> str:  # KeyError would print the message with quotes
-        return str(self.args[0])
+from pcdet_trail.utils.errors import ConfigError, UnknownNameError
 
 
 def make_register(table: Dict[str, type], kind: str) -> Callable:
@@ -19,7 +14,7 @@ def make_register(table: Dict[str, type], kind: str) -> Callable:
         key = name or cls.__name__
         existing = table.get(key)
         if existing is not None and existing is not cls:
-            raise ValueError(f"{kind} registry already has '{key}' ({existing.__module__}.{existing.__qualname__})")
+            raise ConfigError(f"{kind} registry already has '{key}' ({existing.__module__}.{existing.__qualname__})")
         table[key] = cls
         return cls
 

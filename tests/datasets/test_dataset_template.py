@@ -67,6 +67,23 @@ def test_registry_and_build_errors(kitti_cfg, tmp_path):
         build_dataloader(kitti_cfg, ["Car"], 1, dist=False, root_path=tmp_path, workers=0, training=False)
 
 
+def test_register_adds_a_plugin_dataset_to_the_registry(kitti_root, kitti_cfg):
+    @datasets.register("PluginKitti")
+    class PluginKitti(datasets.KittiDataset):
+        """A plugin's dataset class, registered from outside the package like a model plugin."""
+
+    try:
+        assert datasets.__all__["PluginKitti"] is PluginKitti
+        with pytest.raises(ValueError, match="already has 'PluginKitti'"):
+            datasets.register("PluginKitti")(type("Other", (datasets.DatasetTemplate,), {}))
+        kitti_cfg.DATASET = "PluginKitti"
+        dataset, _, _ = build_dataloader(kitti_cfg, ["Car"], 1, dist=False, root_path=kitti_root, workers=0,
+                                         training=False)
+        assert type(dataset) is PluginKitti and len(dataset) > 0
+    finally:
+        datasets.__all__.pop("PluginKitti")
+
+
 def test_data_path_resolution(tmp_path):
     assert resolve_data_path("../data/kitti") == ROOT_DIR / "data" / "kitti"
     assert resolve_data_path(tmp_path) == tmp_path

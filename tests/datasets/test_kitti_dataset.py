@@ -45,11 +45,12 @@ def test_info_files_have_openpcdet_fields(kitti_root):
     assert annos["index"].tolist() == list(range(num_obj)) + [-1] * (num_gt - num_obj)
     assert (annos["num_points_in_gt"][num_obj:] == -1).all() and (annos["num_points_in_gt"][:num_obj] >= 0).all()
     assert (annos["score"] == -1).all()
-    # num_points_in_gt counts FOV points inside each LiDAR box
+    # num_points_in_gt counts FOV points inside each LiDAR box's hull (OpenPCDet's in_hull: no 1 cm margin)
     calib = Calibration(kitti_root / "training/calib/000002.txt")
     points = kitti_utils.read_points_bin(kitti_root / "training/velodyne/000002.bin")
     fov = points[kitti_utils.get_fov_flag(calib.lidar_to_rect(points[:, :3]), info["image"]["image_shape"], calib)]
-    counts = points_in_boxes_cpu(fov[:, :3], annos["gt_boxes_lidar"].astype(np.float32)).sum(axis=1)
+    corners = box_utils.boxes_to_corners_3d(annos["gt_boxes_lidar"])
+    counts = np.array([box_utils.in_hull(fov[:, :3], c).sum() for c in corners])
     np.testing.assert_array_equal(counts, annos["num_points_in_gt"][:num_obj])
 
 

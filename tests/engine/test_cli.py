@@ -13,15 +13,18 @@ from pcdet_trail.engine.dist_launch import random_free_port
 from pcdet_trail.engine.experiment import experiment_dir, per_process_batch_size, select_device
 from pcdet_trail.engine.train_utils import NonFiniteLossError
 from pcdet_trail.utils.checkpoint import CheckpointError
+from pcdet_trail.utils.errors import MissingFileError, UnknownNameError, UsageError
 
 
 @pytest.mark.parametrize("error, expected", [
     (ConfigError("config file not found: x.yaml"), "prog: error: config file not found: x.yaml"),
     (CheckpointError("checkpoint a.pth is empty (0 bytes)"), "prog: error: checkpoint a.pth is empty (0 bytes)"),
-    (FileNotFoundError("--ckpt b.pth: no such file"), "prog: error: --ckpt b.pth: no such file"),
+    (MissingFileError("--ckpt b.pth: no such file"), "prog: error: --ckpt b.pth: no such file"),
     (NonFiniteLossError("non-finite loss (nan) at iteration 7\nmore"),
      "prog: error: non-finite loss (nan) at iteration 7"),
-    (KeyError("MODEL"), "prog: error: missing key 'MODEL'"),
+    (UnknownNameError("unknown MODEL.NAME 'X'; known: SECONDNet"),
+     "prog: error: unknown MODEL.NAME 'X'; known: SECONDNet"),
+    (UsageError("--cfg_file is required"), "prog: error: --cfg_file is required"),
 ])
 def test_guard_prints_one_line_and_returns_1(error, expected, capsys, monkeypatch):
     monkeypatch.delenv(cli.DEBUG_ENV, raising=False)
@@ -39,12 +42,18 @@ def test_guard_keeps_bugs_and_debug_mode_tracebacks(monkeypatch):
 
     with pytest.raises(ZeroDivisionError):
         cli.run_guarded(bug, "prog")
+    for builtin_error in (ValueError("shape bug inside an op"), KeyError("voxel_features"), FileNotFoundError("x")):
+        def raise_builtin(err=builtin_error):
+            raise err
+
+        with pytest.raises(type(builtin_error)):  # not a user error: the traceback is kept
+            cli.run_guarded(raise_builtin, "prog")
     monkeypatch.setenv(cli.DEBUG_ENV, "1")
 
     def user_error():
-        raise ValueError("x")
+        raise UsageError("x")
 
-    with pytest.raises(ValueError):
+    with pytest.raises(UsageError):
         cli.run_guarded(user_error, "prog")
     assert cli.run_guarded(lambda: None, "prog") == 0
 

@@ -15,6 +15,7 @@ from engine_subprocess import HERE, REPO, plugin_env, run_script  # noqa: E402
 
 from pcdet_trail.engine import dist as dist_utils  # noqa: E402
 from pcdet_trail.engine.dist_launch import port_is_free, random_free_port, torchrun_command  # noqa: E402
+from pcdet_trail.engine.tb_logger import scalar_files  # noqa: E402
 
 
 def _launch(script, nprocs, *args, env, timeout=180):
@@ -62,7 +63,7 @@ def test_parameters_identical_on_both_ranks(dist_run):
 def test_only_rank0_writes_and_sync_bn_falls_back_on_cpu(dist_run):
     _, _, out, proc = dist_run
     assert len(list(out.glob("log_train_*.txt"))) == 1
-    assert len(list((out / "tensorboard").glob("events.out.tfevents.*"))) == 1
+    assert len(scalar_files(out / "tensorboard")) == 1
     assert sorted(p.name for p in (out / "ckpt").glob("*.pth")) == ["checkpoint_epoch_1.pth", "checkpoint_epoch_2.pth"]
     log = next(out.glob("log_train_*.txt")).read_text()
     assert "total_batch_size: 2" in log and "processes=2" in log

@@ -1,4 +1,5 @@
-"""Optimizers and LR schedules against OpenPCDet's numbers (facts §3.2, §3.8)."""
+"""Optimizers and LR schedules against OpenPCDet's numbers (`tools/train_utils/optimization/__init__.py`,
+`learning_schedules_fastai.py`)."""
 import io
 import math
 
@@ -28,7 +29,7 @@ class Net(nn.Module):
         return self.head(self.conv(x).mean(dim=(2, 3))) * self.scale
 
 
-# facts §3.8: SECOND, 100 it/epoch x 80 epochs = 8000 steps
+# OpenPCDet's OneCycle (learning_schedules_fastai.py) traced for SECOND, 100 it/epoch x 80 epochs = 8000 steps
 ONECYCLE_TRACE = [(0, 3e-4, 0.95), (1600, 1.65e-3, 0.90), (3199, 3e-3, 0.85), (3200, 3e-3, 0.85),
                   (4000, 2.79904e-3, 0.8567), (7999, 3.03213e-8, 0.95)]
 

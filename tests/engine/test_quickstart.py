@@ -1,29 +1,123 @@
-"""The README's main job in miniature: `bash scripts/quickstart.sh` with 4 frames and 1 epoch (real simulator,
-KITTI infos, SECOND from cfgs/kitti_models/second_tiny.yaml, the KITTI evaluator, PNGs)."""
+"""The README's main job in miniature: `bash scripts/quickstart.sh` with 4 simulated frames and one epoch of
+TraIL-Det pre-training and of each fine-tuning (real simulator, KITTI infos, TrailPretrain, SECOND from
+cfgs/kitti_models/second_tiny.yaml, the KITTI evaluator, the Table-1-shaped table, PNGs), then a resumed run
+that skips every finished stage; and the table / time-left helpers on their own."""
+import json
 import os
+import re
 import subprocess
 from pathlib import Path
 
 import pytest
 
+from pcdet_trail.engine.quickstart import Progress, Stage, ap_table, format_table1, moderate_mean
+
 REPO = Path(__file__).resolve().parents[2]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+TABLE_HEAD = ("| Pre-train. | mAP (Mod.) | Car Easy | Car Mod. | Car Hard | Pedestrian Easy | Pedestrian Mod. | "
+              "Pedestrian Hard | Cyclist Easy | Cyclist Mod. | Cyclist Hard |")
+RESULT_TXT = """Car AP@0.70, 0.70, 0.70:
+bbox AP:90.0000, 80.0000, 70.0000
+3d   AP:60.0000, 50.0000, 40.0000
+Car AP_R40@0.70, 0.70, 0.70:
+bbox AP:91.0000, 81.0000, 71.0000
+3d   AP:62.0000, 52.0000, 42.0000
+Car AP_R40@0.70, 0.50, 0.50:
+3d   AP:99.0000, 99.0000, 99.0000
+Pedestrian AP_R40@0.50, 0.50, 0.50:
+3d   AP:30.0000, 20.0000, 10.0000
+"""
+
+
+def test_table1_shape_values_and_difference():
+    scratch = ap_table(RESULT_TXT)
+    assert scratch[("Car", "moderate")] == 52.0 and scratch[("Pedestrian", "hard")] == 10.0  # R40, strict set
+    assert moderate_mean(scratch) == pytest.approx(36.0)  # classes present only (no Cyclist rows)
+    trail = {**scratch, ("Car", "moderate"): 55.5}
+    text = format_table1({"Scratch": scratch, "TraIL-Det": trail}, "caption", diff_row=("diff", "TraIL-Det", "Scratch"))
+    lines = text.splitlines()
+    assert lines[0] == "caption" and lines[2] == TABLE_HEAD
+    assert lines[4].startswith("| Scratch | 36.00 | 62.00 | 52.00 | 42.00 | 30.00 | 20.00 | 10.00 | n/a |")
+    assert lines[6] == "| diff | +1.75 | +0.00 | +3.50 | +0.00 | +0.00 | +0.00 | +0.00 | n/a | n/a | n/a |"
+
+
+def test_time_left_rescales_the_estimates_by_the_measured_speed(capsys):
+    stages = [Stage(n, n, est, lambda: None) for n, est in (("a", 10.0), ("b", 30.0), ("c", 60.0))]
+    progress = Progress(stages, start_time=0.0)
+    assert progress.time_left(0) == 100.0
+    progress.measured.append((10.0, 25.0))  # the first stage ran 2.5x slower than estimated
+    assert progress.time_left(1) == pytest.approx(2.5 * 90.0)
+    progress.announce(1)
+    printed = capsys.readouterr().out
+    assert "[quickstart 2/3 |" in printed and "| about 3m45s left] b" in printed
+
+
+def _numbers(row: str):
+    return [None if c.strip() == "n/a" else float(c) for c in row.strip().strip("|").split("|")[1:]]
 
 
 @pytest.mark.slow
 def test_quickstart_tiny_end_to_end(tmp_path):
-    env = dict(os.environ, QUICKSTART_FRAMES="4", QUICKSTART_EPOCHS="1", QUICKSTART_VIS_FRAMES="2",
-               QUICKSTART_SKIP_SETUP="1", QUICKSTART_DATA=str(tmp_path / "data"), QUICKSTART_OUT=str(tmp_path / "out"),
-               QUICKSTART_WORKERS="0", OMP_NUM_THREADS="2")
+    env = dict(os.environ, QUICKSTART_FRAMES="4", QUICKSTART_PRETRAIN_EPOCHS="1", QUICKSTART_FINETUNE_EPOCHS="1",
+               QUICKSTART_VIS_FRAMES="1", QUICKSTART_SKIP_SETUP="1", QUICKSTART_DATA=str(tmp_path / "data"),
+               QUICKSTART_OUT=str(tmp_path / "out"), QUICKSTART_WORKERS="0", OMP_NUM_THREADS="2")
     proc = subprocess.run(["bash", str(REPO / "scripts" / "quickstart.sh")], cwd=tmp_path, env=env,
-                          capture_output=True, text=True, timeout=300)
+                          capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, (proc.stdout[-3000:], proc.stderr[-3000:])
     out = tmp_path / "out"
-    assert "Car AP@0.70, 0.70, 0.70:" in proc.stdout and "3d   AP:" in proc.stdout
-    assert "moderate mAP (3D, R11 / R40) over Car" in proc.stdout
-    assert "train:" in proc.stderr and "eval:" in proc.stderr  # progress bars were shown
-    assert (out / "ckpt" / "checkpoint_epoch_1.pth").is_file()
-    assert (out / "eval" / "eval_with_train" / "epoch_1" / "val" / "result.pkl").is_file()
-    pngs = sorted((out / "vis").glob("*.png"))
-    assert [p.name for p in pngs if p.name.startswith("bev_")] and (out / "vis" / "loss_curve.png") in pngs
-    assert all(p.read_bytes()[:8] == PNG_MAGIC for p in pngs)
+    stage_lines = re.findall(r"==== \[quickstart (\d)/5 \| \d+m\d\ds elapsed \| about \d+m\d\ds left\] (.*)", proc.stdout)
+    assert [int(n) for n, _ in stage_lines] == [1, 2, 3, 4, 5]
+    assert "pre-training SECOND's backbone with TraIL-Det" in stage_lines[1][1]
+    assert "train:" in proc.stderr and "eval:" in proc.stderr  # the training / evaluation progress bars
+    assert "DATA_CONFIG.UNLABELED True" in proc.stdout and "--pretrained_model" in proc.stdout  # commands shown
+
+    # pre-training wrote a checkpoint; the TraIL-Det fine-tuning loaded its backbone (not the head)
+    assert (out / "pretrain" / "ckpt" / "checkpoint_epoch_1.pth").is_file()
+    trail_log = next((out / "finetune_trail").glob("log_train_*.txt")).read_text()
+    loaded, total = map(int, re.search(r"==> Done \(loaded (\d+)/(\d+)\)", trail_log).groups())
+    assert 0 < loaded < total
+    scratch_log = next((out / "finetune_scratch").glob("log_train_*.txt")).read_text()
+    assert "pretrained_model None" in scratch_log
+
+    # the table: printed, saved, and equal to the evaluator's numbers
+    lines = proc.stdout.splitlines()
+    head = lines.index(TABLE_HEAD)
+    rows = {line.split("|")[1].strip(): _numbers(line) for line in lines[head + 2:head + 5]}
+    assert list(rows) == ["Scratch", "TraIL-Det (ours)", "TraIL-Det - Scratch"]
+    for name, folder in (("Scratch", "finetune_scratch"), ("TraIL-Det (ours)", "finetune_trail")):
+        table = ap_table((out / folder / "eval" / "eval_with_train" / "epoch_1" / "val" / "result.txt").read_text())
+        assert rows[name][1] == pytest.approx(table[("Car", "easy")], abs=0.006)
+        assert rows[name][0] == pytest.approx(moderate_mean(table), abs=0.006)
+    assert rows["TraIL-Det - Scratch"][0] == pytest.approx(rows["TraIL-Det (ours)"][0] - rows["Scratch"][0], abs=0.011)
+    assert TABLE_HEAD in (out / "quickstart_table.md").read_text()
+    summary = json.loads((out / "results.json").read_text())
+    assert set(summary) == {"Scratch", "TraIL-Det (ours)"}
+
+    pngs = {p.name for p in (out / "vis").glob("*.png")}
+    assert {"ap_bars.png", "loss_pretrain.png", "loss_finetune.png"} <= pngs
+    assert any(n.startswith("bev_compare_") for n in pngs)
+    assert all(p.read_bytes()[:8] == PNG_MAGIC for p in (out / "vis").glob("*.png"))
+    pages = sorted(p.name for p in (out / "vis").glob("view3d_*.html"))
+    assert len(pages) == 2 and pages[0].endswith("_scratch.html") and pages[1].endswith("_trail.html")
+
+    # resumed: every finished stage is skipped, the report is made again
+    resumed = subprocess.run(["bash", str(REPO / "scripts" / "quickstart.sh")], cwd=tmp_path,
+                             env=dict(env, QUICKSTART_RESUME="1"), capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert resumed.stdout.count("(done earlier: skipped)") == 4 and TABLE_HEAD in resumed.stdout
+
+
+def test_missing_inputs_and_foreign_data_folder_are_clear_errors(tmp_path):
+    from pcdet_trail.engine.quickstart import QuickstartError, Quickstart, parse_args
+
+    qs = Quickstart(parse_args(["--data", str(tmp_path / "d"), "--out", str(tmp_path / "o"), "--frames", "4",
+                                "--pretrain_cfg", "cfgs/trail_models/none.yaml"]))
+    with pytest.raises(QuickstartError, match="pre-training cfg cfgs/trail_models/none.yaml not found"):
+        qs.pretrain()
+    with pytest.raises(QuickstartError, match="pre-trained checkpoint .* missing"):
+        qs.finetune("trail")
+    (tmp_path / "d").mkdir()
+    (tmp_path / "d" / "mine.txt").write_text("a user's file")
+    with pytest.raises(QuickstartError, match="not a quickstart data set .* refusing to overwrite"):
+        qs.simulate()
+    assert (tmp_path / "d" / "mine.txt").is_file()

@@ -11,9 +11,10 @@ import engine_tiny_plugin  # noqa: E402
 from engine_subprocess import REPO, error_lines, run_inprocess, run_script  # noqa: E402
 
 from pcdet_trail.engine import cli  # noqa: E402
+from pcdet_trail.engine.tb_logger import read_scalars  # noqa: E402
 from pcdet_trail.utils.checkpoint import load_checkpoint  # noqa: E402
 
-TRAIN_DEFAULTS = {  # facts §3.4
+TRAIN_DEFAULTS = {  # OpenPCDet's tools/train.py parse_config
     "cfg_file": None, "batch_size": None, "epochs": None, "workers": 4, "extra_tag": "default", "ckpt": None,
     "pretrained_model": None, "launcher": "none", "tcp_port": 18888, "sync_bn": False, "fix_random_seed": False,
     "ckpt_save_interval": 1, "local_rank": None, "max_ckpt_save_num": 30, "merge_all_iters_to_one_epoch": False,
@@ -21,7 +22,7 @@ TRAIN_DEFAULTS = {  # facts §3.4
     "use_tqdm_to_record": False, "logger_iter_interval": 50, "ckpt_save_time_interval": 300, "wo_gpu_stat": False,
     "use_amp": False,
 }
-TEST_DEFAULTS = {  # facts §3.5
+TEST_DEFAULTS = {  # OpenPCDet's tools/test.py parse_config
     "cfg_file": None, "batch_size": None, "workers": 4, "extra_tag": "default", "ckpt": None,
     "pretrained_model": None, "launcher": "none", "tcp_port": 18888, "local_rank": None, "set_cfgs": None,
     "max_waiting_mins": 30, "start_epoch": 0, "eval_tag": "default", "eval_all": False, "ckpt_dir": None,
@@ -63,7 +64,7 @@ def test_train_writes_openpcdet_output_tree(trained):
     _, cfg_file, out, proc = trained
     assert sorted(p.name for p in (out / "ckpt").iterdir()) == ["checkpoint_epoch_1.pth", "checkpoint_epoch_2.pth"]
     assert len(list(out.glob("log_train_*.txt"))) == 1 and (out / cfg_file.name).is_file()
-    assert list((out / "tensorboard").glob("events.out.tfevents.*"))
+    assert "train/loss" in read_scalars(out / "tensorboard")
     eval_dir = out / "eval" / "eval_with_train"
     assert (eval_dir / "epoch_2" / "val" / "result.pkl").is_file()
     assert (eval_dir / "eval_list_val.txt").read_text().split() == ["2"]  # only the last epoch by default

@@ -13,8 +13,8 @@ import engine_tiny_plugin  # noqa: E402  (registers TinyPointDetector / TinyScen
 from pcdet_trail.config import cfg_from_yaml_file  # noqa: E402
 from pcdet_trail.datasets import build_dataloader  # noqa: E402
 from pcdet_trail.engine.optimization import build_optimizer, build_scheduler  # noqa: E402
-from pcdet_trail.engine.tb_logger import ScalarEventWriter, read_scalars  # noqa: E402
-from pcdet_trail.engine.train_utils import (AmpContext, NonFiniteLossError, TrainStats,  # noqa: E402
+from pcdet_trail.engine.tb_logger import create_summary_writer, read_scalars  # noqa: E402
+from pcdet_trail.engine.train_utils import (AmpContext, NonFiniteLossError, TrainSettings, TrainStats,  # noqa: E402
                                             resume_from_latest, rotate_checkpoints, train_model)
 from pcdet_trail.models import build_network, model_fn_decorator  # noqa: E402
 from pcdet_trail.utils.checkpoint import load_checkpoint  # noqa: E402
@@ -58,7 +58,7 @@ def run(cfg, loader, model, optimizer, ckpt_dir, start_epoch=0, start_iter=0, **
 
 def test_epochs_checkpoints_and_scalars(tmp_path):
     cfg, loader, model, optimizer = setup(tmp_path, epochs=2)
-    tb = ScalarEventWriter(tmp_path / "tensorboard")
+    tb = create_summary_writer(tmp_path / "tensorboard")
     stats = TrainStats()
     final_it = run(cfg, loader, model, optimizer, tmp_path / "ckpt", tb_log=tb, stats=stats)
     tb.close()
@@ -96,6 +96,25 @@ def test_resume_skips_a_corrupt_newest_checkpoint_and_finishes_with_the_same_cou
     for key, val in model2.state_dict().items():
         torch.testing.assert_close(val, saved[key])
     assert run(cfg2, loader2, model2, optimizer2, tmp_path / "ckpt", start_epoch=epoch, start_iter=it) == 6
+
+
+def test_resume_names_the_reason_and_never_hides_a_bug(tmp_path, pcdet_log):
+    """Only checkpoint problems (CheckpointError) are skipped, each with its file and reason; a bug inside the
+    loader (any other exception) stops auto-resume with its traceback."""
+    _, _, model, optimizer = setup(tmp_path)
+    ckpt_dir = tmp_path / "ckpt"
+    ckpt_dir.mkdir()
+    torch.save({"model_state": {"bogus": torch.zeros(1)}}, ckpt_dir / "checkpoint_epoch_1.pth")
+    assert resume_from_latest(model, optimizer, ckpt_dir, logger=LOGGER) == (0, 0, None)
+    assert "auto-resume: skipping" in pcdet_log.text and "checkpoint_epoch_1.pth" in pcdet_log.text
+    assert "does not match the model built from the cfg" in pcdet_log.text
+
+    class BuggyLoader(torch.nn.Module):
+        def load_params_with_optimizer(self, *args, **kwargs):
+            raise RuntimeError("shape bug inside the loader")
+
+    with pytest.raises(RuntimeError, match="shape bug"):
+        resume_from_latest(BuggyLoader(), optimizer, ckpt_dir, logger=LOGGER)
 
 
 def test_resume_from_an_empty_folder_starts_fresh(tmp_path):
@@ -148,6 +167,26 @@ def test_warmup_scheduler_drives_the_first_epochs(tmp_path):
                 rank=0, tb_log=None, ckpt_save_dir=tmp_path / "ckpt", lr_warmup_scheduler=Recorder("warmup", log),
                 logger=LOGGER)
     assert log == [("warmup", 0), ("warmup", 1), ("main", 2), ("main", 3)]
+
+
+def test_settings_object_and_openpcdet_keywords_train_the_same(tmp_path):
+    results = []
+    for style in ("settings", "keywords"):
+        cfg, loader, model, optimizer = setup(tmp_path / style, epochs=1)
+        torch.manual_seed(0)
+        scheduler, _ = build_scheduler(optimizer, len(loader), 1, 0, cfg.OPTIMIZATION)
+        kwargs = dict(rank=0, tb_log=None, ckpt_save_dir=tmp_path / style / "ckpt", logger=LOGGER,
+                      max_ckpt_save_num=3)
+        if style == "settings":
+            it = train_model(model, optimizer, loader, model_fn_decorator(), scheduler,
+                             TrainSettings(optim_cfg=cfg.OPTIMIZATION, **kwargs), total_epochs=1)
+        else:
+            it = train_model(model, optimizer, loader, model_fn_decorator(), scheduler, cfg.OPTIMIZATION, 0, 1, 0,
+                             **kwargs)
+        results.append((it, load_checkpoint(tmp_path / style / "ckpt" / "checkpoint_epoch_1.pth")["it"]))
+    assert results[0] == results[1] == (2, 2)
+    with pytest.raises(TypeError, match="unexpected keyword argument 'ckpt_interval'"):
+        train_model(model, optimizer, loader, model_fn_decorator(), scheduler, cfg.OPTIMIZATION, ckpt_interval=2)
 
 
 def test_empty_loader_is_a_clear_error(tmp_path):

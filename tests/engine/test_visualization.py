@@ -48,3 +48,21 @@ def test_prediction_frames_match_annos_by_frame_id(tmp_path):
     paths = save_prediction_frames(_Frames(), annos, tmp_path, num_frames=2, score_thresh=0.5)
     assert [p.name for p in paths] == ["bev_000000.png", "bev_000001.png"]
     assert all(p.read_bytes()[:8] == PNG_MAGIC for p in paths)
+
+
+def test_ap_bars_and_two_model_comparison(tmp_path):
+    from pcdet_trail.engine.visualization import save_ap_bars, save_bev_comparison, save_comparison_frames
+
+    aps = {"scratch": {("Car", "easy"): 50.0, ("Car", "moderate"): 40.0}, "TraIL-Det": {("Car", "moderate"): 45.0}}
+    bars = save_ap_bars(tmp_path / "ap.png", aps, ["Car", "Pedestrian"])
+    assert bars.read_bytes()[:8] == PNG_MAGIC
+    with pytest.raises(ValueError, match="no model results"):
+        save_ap_bars(tmp_path / "none.png", {}, ["Car"])
+    frame = _Frames()[0]
+    one = save_bev_comparison(tmp_path / "cmp.png", frame["points"], frame["gt_boxes"][:, :7],
+                              {"a": (np.zeros((0, 7)), []), "b": (frame["gt_boxes"][:, :7], [1])}, ["Car"])
+    assert one.read_bytes()[:8] == PNG_MAGIC
+    annos = [{"frame_id": "000000", "name": np.array(["Car"]), "score": np.array([0.9]),
+              "boxes_lidar": np.array([[10, 0, -1, 3.9, 1.6, 1.5, 0]])}]
+    paths = save_comparison_frames(_Frames(), {"scratch": [], "TraIL-Det": annos}, tmp_path, num_frames=2)
+    assert [p.name for p in paths] == ["bev_compare_000000.png", "bev_compare_000001.png"]

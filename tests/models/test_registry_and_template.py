@@ -11,6 +11,7 @@ from easydict import EasyDict
 from pcdet_trail.models import backbones_2d, build_network, dense_heads, detectors, load_data_to_device
 from pcdet_trail.models.backbones_3d import vfe
 from pcdet_trail.models.detectors import Detector3DTemplate
+from pcdet_trail.utils import checkpoint as checkpoint_io
 from pcdet_trail.utils.checkpoint import CheckpointError, checkpoint_state, save_checkpoint
 from pcdet_trail.utils.registry import UnknownNameError
 
@@ -106,7 +107,8 @@ def _saved_model(tmp_path, name="m", **kw):
     return model, optimizer, path
 
 
-def test_load_params_from_file_is_non_strict_and_logs(tmp_path, caplog):
+def test_load_params_from_file_is_non_strict_and_logs(tmp_path, caplog, monkeypatch):
+    monkeypatch.setattr(checkpoint_io, "_TRANSFER_RULES", [])  # OpenPCDet's rule alone (plugins may add rules)
     source, _, path = _saved_model(tmp_path, out=6)
     target = build_network(_cfg(out=5), num_class=2, dataset=_dataset())  # BEV shapes differ
     logger = logging.getLogger("test_template.load")  # propagates to caplog whatever the project logger's setup

@@ -1,4 +1,5 @@
-"""Rotated BEV intersection / IoU / NMS against a float64 shapely oracle, on both code paths.
+"""The exact mode (`exact=True`) of rotated BEV intersection / IoU / NMS against a float64 shapely oracle,
+on both code paths. (The default, OpenPCDet's kernel semantics, is tested in test_iou3d_kernel_semantics.py.)
 
 The CPU path is the numba kernel; the device path (what CUDA tensors run) is the vectorised torch
 clipping of `rotated_geometry`, which is exercised here on CPU tensors too.
@@ -16,6 +17,14 @@ from pcdet_trail.ops.iou3d_nms._cpu_kernels import IOU_3D, IOU_BEV
 shapely_geometry = pytest.importorskip("shapely.geometry")
 
 requires_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+
+
+@pytest.fixture(autouse=True)
+def exact_overlap():
+    """Every test here runs the exact mode (the functions' default is OpenPCDet's kernel semantics)."""
+    iou_utils.use_exact_overlap(True)
+    yield
+    iou_utils.use_exact_overlap(False)
 
 
 def random_boxes(rng: np.random.Generator, num: int, centre=(40.0, -20.0), spread=3.0) -> np.ndarray:
@@ -123,7 +132,8 @@ def test_rotated_touching_and_corner_contact_have_zero_iou_on_both_paths():
     np.testing.assert_allclose(iou_utils.boxes_bev_iou_cpu(base, others), expected, atol=1e-6)
     a, b = torch.from_numpy(base), torch.from_numpy(others)
     np.testing.assert_allclose(iou_utils.boxes_iou_bev(a, b).numpy(), expected, atol=1e-9)
-    np.testing.assert_allclose(iou_utils.pair_values_torch(a, b, IOU_BEV, paired=False).numpy(), expected, atol=1e-9)
+    device = iou_utils.pair_values_torch(a, b, IOU_BEV, paired=False, exact=True)
+    np.testing.assert_allclose(device.numpy(), expected, atol=1e-9)
     np.testing.assert_allclose(shapely_iou_bev(base, others), expected, atol=1e-9)
 
 
@@ -135,8 +145,8 @@ def test_zero_padding_boxes_overlap_nothing():
     np.testing.assert_array_equal(iou_utils.boxes_bev_intersection(padding, box), [[0.0], [0.0], [0.0]])
     a, b = torch.from_numpy(box).float(), torch.from_numpy(padding).float()
     for mode in (IOU_BEV, IOU_3D):
-        assert iou_utils.pair_values_torch(a, b, mode, paired=False).abs().sum() == 0  # the device path
-        assert iou_utils.pair_values_torch(a.expand(3, 7), b, mode, paired=True).abs().sum() == 0
+        assert iou_utils.pair_values_torch(a, b, mode, paired=False, exact=True).abs().sum() == 0  # the device path
+        assert iou_utils.pair_values_torch(a.expand(3, 7), b, mode, paired=True, exact=True).abs().sum() == 0
     assert iou_utils.boxes_iou_bev(a, b).abs().sum() == 0 and iou_utils.boxes_iou3d_gpu(a, b).abs().sum() == 0
     assert iou_utils.paired_boxes_iou3d_gpu(a.expand(3, 7).contiguous(), b).abs().sum() == 0
     keep, _ = iou_utils.nms_gpu(torch.cat([b, a]), torch.tensor([0.9, 0.8, 0.7, 0.1]), 0.1)
@@ -150,7 +160,7 @@ def test_nms_heading_plus_minus_pi_is_one_box():
     keep, _ = iou_utils.nms_gpu(boxes, scores, 0.9)
     assert keep.tolist() == [1, 3]  # +-pi and 0 describe the same rectangle; pi/2 overlaps by 1.6^2 only
     order = torch.sort(scores, descending=True, stable=True).indices
-    assert order[iou_utils.rotated_nms_keep_device(boxes[order], 0.9)].tolist() == [1, 3]
+    assert order[iou_utils.rotated_nms_keep_device(boxes[order], 0.9, exact=True)].tolist() == [1, 3]
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -163,7 +173,7 @@ def test_two_threads_give_identical_results(seed, torch_threads):
 
     def run():
         return [iou_utils.boxes_iou_bev(a, b), iou_utils.boxes_iou3d_gpu(a, b),
-                iou_utils.pair_values_torch(a, b, IOU_3D, paired=False),
+                iou_utils.pair_values_torch(a, b, IOU_3D, paired=False, exact=True),
                 iou_utils.nms_gpu(boxes, scores, 0.5)[0], iou_utils.nms_normal_gpu(boxes, scores, 0.5)[0]]
 
     single = run()
@@ -195,9 +205,9 @@ def test_iou3d_and_aligned_variants():
     np.testing.assert_allclose(bev_iou.numpy(), shapely_iou_bev(a.double().numpy(), b.double().numpy()), atol=1e-5)
     np.testing.assert_allclose(iou_utils.boxes_iou3d_gpu(a, a).diagonal().numpy(), 1.0, atol=1e-5)
     for mode, fn in ((IOU_BEV, iou_utils.boxes_iou_bev), (IOU_3D, iou_utils.boxes_iou3d_gpu)):
-        device = iou_utils.pair_values_torch(a, b, mode, paired=False)  # the CUDA path, run on CPU
+        device = iou_utils.pair_values_torch(a, b, mode, paired=False, exact=True)  # the CUDA path, run on CPU
         np.testing.assert_allclose(device.numpy(), fn(a, b).numpy(), atol=5e-5)
-    device_paired = iou_utils.pair_values_torch(a, b, IOU_3D, paired=True)
+    device_paired = iou_utils.pair_values_torch(a, b, IOU_3D, paired=True, exact=True)
     np.testing.assert_allclose(device_paired.numpy(), paired.numpy(), atol=5e-5)
 
 
@@ -254,7 +264,7 @@ def test_nms_matches_greedy_shapely_reference(seed, thresh):
     np.fill_diagonal(kept_iou, 0)
     assert kept_iou.max() <= thresh + 1e-6  # threshold honoured among kept boxes
     order = torch.sort(scores_t, descending=True, stable=True).indices
-    device_keep = iou_utils.rotated_nms_keep_device(boxes_t[order], thresh)
+    device_keep = iou_utils.rotated_nms_keep_device(boxes_t[order], thresh, exact=True)
     assert order[device_keep].tolist() == keep.tolist()  # the CUDA path's algorithm agrees
 
 

@@ -9,11 +9,14 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import pcdet_trail.ops.spconv as spconv
+from pcdet_trail.ops import _numba
 from pcdet_trail.ops.spconv import functional, rulebook
 from pcdet_trail.ops.spconv.functional import sparse_conv_features
 from pcdet_trail.ops.spconv.rulebook import build_conv_rulebook, build_subm_rulebook
 
 SHAPE = [7, 9, 8]
+requires_numba = pytest.mark.skipif(not _numba.AVAILABLE, reason="compares with the numba kernels, which are "
+                                    "off here (PCDET_TRAIL_NO_NUMBA or no numba); test_no_numba.py covers this")
 
 
 def random_sites(num: int, shape, batch_size: int = 1, seed: int = 0) -> torch.Tensor:
@@ -208,6 +211,7 @@ def _both_backends(build, *args):
     return [build(*args, backend=backend) for backend in ("numba", "torch")]
 
 
+@requires_numba
 @pytest.mark.parametrize("seed", [0, 1])
 def test_numba_and_torch_rulebooks_are_identical(seed):
     sites = random_sites(80, SHAPE, batch_size=2, seed=seed)
@@ -367,6 +371,8 @@ def _layer_and_input(layer: str, dtype=torch.float64):
 @pytest.mark.parametrize("backend", ["numba", "numba-gemm", "torch"])
 @pytest.mark.parametrize("layer", ["subm", "conv", "inverse"])
 def test_gradcheck_float64(layer, backend, monkeypatch):
+    if backend != "torch" and not _numba.AVAILABLE:
+        pytest.skip("numba backend: numba is off here (PCDET_TRAIL_NO_NUMBA or no numba)")
     if backend == "numba-gemm":  # the torch.mm path the CPU takes for large channel counts
         monkeypatch.setattr(functional, "_FUSED_MAX_WEIGHTS", 0)
         backend = "numba"
@@ -381,6 +387,7 @@ def test_gradcheck_float64(layer, backend, monkeypatch):
     assert torch.autograd.gradcheck(run, inputs, eps=1e-6, atol=1e-6)
 
 
+@requires_numba
 @pytest.mark.parametrize("channels", [(2, 3), (40, 32)])  # fused micro-kernel / torch.mm path
 @pytest.mark.parametrize("layer", ["subm", "conv", "inverse"])
 def test_numba_and_torch_compute_agree_with_grads(layer, channels):

@@ -111,3 +111,58 @@ def test_unstorable_values_are_rejected_before_writing(tmp_path):
     with pytest.raises(CheckpointError, match="cannot store a set"):
         save_checkpoint({"epoch": 0, "x": {1, 2}}, tmp_path / "bad")
     assert not list(tmp_path.iterdir())
+
+
+# ------------------------------------------------------------------ transfer rules, loading and checking
+class _Net(torch.nn.Module):
+    def __init__(self, width=4):
+        super().__init__()
+        self.backbone = torch.nn.Linear(3, width)
+        self.head = torch.nn.Linear(width, 2)
+
+
+def _prefix_rule(disk_state, model_state):
+    """A pre-training checkpoint stored its backbone under `encoder.`; the detector calls it `backbone.`."""
+    return {("backbone." + k[len("encoder."):] if k.startswith("encoder.") else k): v for k, v in disk_state.items()}
+
+
+def test_transfer_rules_apply_to_pretrained_loads_only(tmp_path, monkeypatch):
+    monkeypatch.setattr(ckpt_mod, "_TRANSFER_RULES", [])
+    torch.manual_seed(0)
+    source = _Net()
+    pre = {"encoder." + k: v for k, v in source.backbone.state_dict().items()}
+    path = save_checkpoint({"model_state": pre}, tmp_path / "pre")
+    target = _Net()
+    with pytest.raises(CheckpointError, match="shares no tensor"):
+        ckpt_mod.check_pretrained_overlap(target, path)
+    assert ckpt_mod.register_transfer_rule(_prefix_rule) is _prefix_rule
+    ckpt_mod.register_transfer_rule(_prefix_rule)
+    assert ckpt_mod._TRANSFER_RULES == [_prefix_rule]
+    ckpt_mod.check_pretrained_overlap(target, path)
+    head_before = target.head.weight.clone()
+    _, loaded = ckpt_mod.load_params_from_file(target, path, to_cpu=True)
+    assert sorted(loaded) == ["backbone.bias", "backbone.weight"]
+    assert torch.equal(target.backbone.weight, source.backbone.weight) and torch.equal(target.head.weight, head_before)
+    with pytest.raises(CheckpointError, match="does not match the model of the cfg"):  # strict checks: no rules
+        ckpt_mod.check_checkpoint_matches(target, path, what="--ckpt")
+    with pytest.raises(CheckpointError, match="does not match the model built from the cfg"):
+        ckpt_mod.load_params_with_optimizer(target, path, to_cpu=True)
+
+
+def test_resume_load_names_the_file_for_model_and_optimizer_mismatch(tmp_path):
+    torch.manual_seed(0)
+    model = _Net()
+    optimizer = torch.optim.SGD(model.parameters(), lr=0.1, momentum=0.9)
+    model.head(model.backbone(torch.randn(2, 3))).sum().backward()
+    optimizer.step()
+    path = save_checkpoint(checkpoint_state(model, optimizer, epoch=2, it=7), tmp_path / "ckpt")
+    other = _Net()
+    it, epoch = ckpt_mod.load_params_with_optimizer(other, path, to_cpu=True,
+                                                    optimizer=torch.optim.SGD(other.parameters(), lr=0.1))
+    assert (it, epoch) == (7, 2) and torch.equal(other.head.weight, model.head.weight)
+    one_group = torch.optim.SGD([{"params": [other.backbone.weight]}, {"params": [other.backbone.bias]}], lr=0.1)
+    with pytest.raises(CheckpointError, match=r"ckpt.pth: optimizer state does not fit OPTIMIZATION") as err:
+        ckpt_mod.load_params_with_optimizer(other, path, to_cpu=True, optimizer=one_group)
+    assert "\n" not in str(err.value)
+    with pytest.raises(CheckpointError, match="does not match the model built from the cfg"):
+        ckpt_mod.load_params_with_optimizer(_Net(width=5), path, to_cpu=True)

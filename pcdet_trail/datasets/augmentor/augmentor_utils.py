@@ -9,6 +9,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from pcdet_trail.utils.errors import ConfigError
 from ...utils import common_utils
 
 
@@ -78,7 +79,7 @@ def global_translation(gt_boxes: np.ndarray, points: np.ndarray, noise_translate
 
 def check_drop_ratio(drop_ratio: float) -> float:
     if not 0.0 <= drop_ratio < 1.0:
-        raise ValueError(f"random_points_dropout: DROP_RATIO must be in [0, 1), got {drop_ratio}")
+        raise ConfigError(f"random_points_dropout: DROP_RATIO must be in [0, 1), got {drop_ratio}")
     return drop_ratio
 
 

@@ -14,6 +14,7 @@ from typing import Collection, Hashable, List, Optional
 
 import numpy as np
 
+from pcdet_trail.utils.errors import ConfigError
 from ...utils import common_utils
 from . import augmentor_utils, database_sampler
 
@@ -39,8 +40,8 @@ class DataAugmentor:
         for cur_cfg in config_list:
             name = cur_cfg["NAME"]
             if name not in AUGMENTATIONS:
-                raise ValueError(f"DATA_AUGMENTOR.AUG_CONFIG_LIST NAME '{name}' is unknown; "
-                                 f"known: {', '.join(AUGMENTATIONS)}")
+                raise ConfigError(f"DATA_AUGMENTOR.AUG_CONFIG_LIST NAME '{name}' is unknown; "
+                                  f"known: {', '.join(AUGMENTATIONS)}")
             if name in disabled:
                 continue
             queue.append(getattr(self, name)(config=cur_cfg))
@@ -75,7 +76,7 @@ class DataAugmentor:
         if data_dict is None:
             for axis in config["ALONG_AXIS_LIST"]:
                 if axis not in ("x", "y"):
-                    raise ValueError(f"random_world_flip: ALONG_AXIS_LIST entries must be 'x' or 'y', got '{axis}'")
+                    raise ConfigError(f"random_world_flip: ALONG_AXIS_LIST entries must be 'x' or 'y', got '{axis}'")
             return partial(self.random_world_flip, config=config)
         gt_boxes, points = data_dict["gt_boxes"], data_dict["points"]
         for cur_axis in config["ALONG_AXIS_LIST"]:
@@ -107,7 +108,7 @@ class DataAugmentor:
     def random_world_translation(self, data_dict: Optional[dict] = None, config=None):
         if data_dict is None:
             if len(config["NOISE_TRANSLATE_STD"]) != 3:
-                raise ValueError("random_world_translation: NOISE_TRANSLATE_STD must have 3 values (x, y, z)")
+                raise ConfigError("random_world_translation: NOISE_TRANSLATE_STD must have 3 values (x, y, z)")
             return partial(self.random_world_translation, config=config)
         gt_boxes, points, noise_translate = augmentor_utils.global_translation(
             data_dict["gt_boxes"], data_dict["points"], config["NOISE_TRANSLATE_STD"], return_translate=True)

@@ -1,4 +1,5 @@
-"""GT sampling ("copy-paste") from a ground-truth database (OpenPCDet's `DataBaseSampler`, facts §5.4).
+"""GT sampling ("copy-paste") from a ground-truth database (OpenPCDet's `DataBaseSampler`,
+`pcdet/datasets/augmentor/database_sampler.py`).
 
 cfg keys (the `gt_sampling` entry of AUG_CONFIG_LIST): DB_INFO_PATH (list, relative to the dataset root;
 BACKUP_DB_INFO used when missing), PREPARE {filter_by_min_points: ['Car:5', ...], filter_by_difficulty: [-1]},
@@ -14,14 +15,19 @@ from typing import Collection, Dict, Hashable, List
 
 import numpy as np
 
+from pcdet_trail.utils.errors import ConfigError, DatasetError, MissingFileError
+from pcdet_trail.utils.pickle_io import load_pickle
+from ...ops.iou3d_nms import iou3d_nms_utils
 from ...utils import box_utils
-from ..info_io import load_pickle
 
 
 def frame_key(db_info: dict) -> Hashable:
-    """The frame an object was cut from: KITTI `image_idx`, Waymo (`sequence_name`, `sample_idx`)."""
+    """The frame an object was cut from: KITTI `image_idx`, Waymo (`sequence_name`, `sample_idx`), custom
+    data the `<idx>` of its `gt_database/<idx>_<name>_<gt_idx>.bin` (OpenPCDet's custom dbinfos have no id)."""
     if "image_idx" in db_info:
         return str(db_info["image_idx"])
+    if "sequence_name" not in db_info:
+        return Path(db_info["path"]).name[:-len("_%s_%d.bin" % (db_info["name"], db_info["gt_idx"]))]
     return str(db_info["sequence_name"]), int(db_info["sample_idx"])
 
 
@@ -32,15 +38,15 @@ class DataBaseSampler:
         self.sampler_cfg = sampler_cfg
         self.logger = logger
         if sampler_cfg.get("DATABASE_WITH_FAKELIDAR", False):
-            raise ValueError("gt_sampling: DATABASE_WITH_FAKELIDAR databases are not supported; "
-                             "re-create the GT database with create_kitti_infos")
+            raise ConfigError("gt_sampling: DATABASE_WITH_FAKELIDAR databases are not supported; "
+                              "re-create the GT database with create_kitti_infos")
         self.num_point_features = sampler_cfg["NUM_POINT_FEATURES"]
         self.db_data_path = list(sampler_cfg.get("DB_DATA_PATH", []))
         self.db_infos = self._load_db_infos(list(sampler_cfg["DB_INFO_PATH"]))
         for func_name, val in sampler_cfg.get("PREPARE", {}).items():
             if func_name not in ("filter_by_min_points", "filter_by_difficulty"):
-                raise ValueError(f"gt_sampling.PREPARE key '{func_name}' is unknown; "
-                                 f"known: filter_by_min_points, filter_by_difficulty")
+                raise ConfigError(f"gt_sampling.PREPARE key '{func_name}' is unknown; "
+                                  f"known: filter_by_min_points, filter_by_difficulty")
             self.db_infos = getattr(self, func_name)(self.db_infos, val)
         self.use_shared_memory = sampler_cfg.get("USE_SHARED_MEMORY", False)
         self._global_points = None  # memory map of the stacked database, opened lazily per worker
@@ -60,8 +66,8 @@ class DataBaseSampler:
                 self.db_data_path = [backup["DB_DATA_PATH"]]
                 self.num_point_features = backup["NUM_POINT_FEATURES"]
             if not path.exists():
-                raise FileNotFoundError(f"gt_sampling: DB_INFO_PATH file not found: {' nor '.join(tried)} "
-                                        f"(create it with create_kitti_infos / create_waymo_infos)")
+                raise MissingFileError(f"gt_sampling: DB_INFO_PATH file not found: {' nor '.join(tried)} "
+                                       f"(create it with create_kitti_infos / create_waymo_infos)")
             infos = load_pickle(path, dict)
             for name in self.class_names:
                 db_infos[name].extend(infos.get(name, []))
@@ -74,7 +80,7 @@ class DataBaseSampler:
                 class_name, sample_num = entry.split(":")
                 sample_num = int(sample_num)
             except ValueError:
-                raise ValueError(f"gt_sampling.SAMPLE_GROUPS entry '{entry}' must look like 'Car:15'") from None
+                raise ConfigError(f"gt_sampling.SAMPLE_GROUPS entry '{entry}' must look like 'Car:15'") from None
             if class_name not in self.class_names:
                 continue
             sample_class_num[class_name] = sample_num
@@ -156,15 +162,15 @@ class DataBaseSampler:
         else:
             file_path = self.root_path / info["path"]
             if not file_path.is_file():
-                raise FileNotFoundError(f"gt_sampling: database file not found: {file_path}")
+                raise MissingFileError(f"gt_sampling: database file not found: {file_path}")
             raw = np.fromfile(str(file_path), dtype=np.float32)
             if raw.size % self.num_point_features != 0:
-                raise ValueError(f"gt_sampling: {file_path} has {raw.size} floats, not a multiple of "
-                                 f"NUM_POINT_FEATURES={self.num_point_features}")
+                raise DatasetError(f"gt_sampling: {file_path} has {raw.size} floats, not a multiple of "
+                                   f"NUM_POINT_FEATURES={self.num_point_features}")
             obj_points = raw.reshape(-1, self.num_point_features)
         if obj_points.shape[0] != info["num_points_in_gt"]:
-            raise ValueError(f"gt_sampling: {info['path']} holds {obj_points.shape[0]} points, its db info says "
-                             f"num_points_in_gt={info['num_points_in_gt']}")
+            raise DatasetError(f"gt_sampling: {info['path']} holds {obj_points.shape[0]} points, its db info says "
+                               f"num_points_in_gt={info['num_points_in_gt']}")
         return obj_points
 
     def add_sampled_boxes_to_scene(self, data_dict: dict, sampled_gt_boxes: np.ndarray,
@@ -176,8 +182,8 @@ class DataBaseSampler:
         mv_height = None
         if self.sampler_cfg.get("USE_ROAD_PLANE", False):
             if "road_plane" not in data_dict or "calib" not in data_dict:
-                raise ValueError(f"gt_sampling: USE_ROAD_PLANE is True but frame {data_dict.get('frame_id')} has no "
-                                 f"road plane (planes/<id>.txt) or calib; set USE_ROAD_PLANE: False")
+                raise DatasetError(f"gt_sampling: USE_ROAD_PLANE is True but frame {data_dict.get('frame_id')} has no "
+                                   f"road plane (planes/<id>.txt) or calib; set USE_ROAD_PLANE: False")
             sampled_gt_boxes, mv_height = self.put_boxes_on_road_planes(
                 sampled_gt_boxes, data_dict["road_plane"], data_dict["calib"])
         obj_points_list = []
@@ -199,8 +205,6 @@ class DataBaseSampler:
 
     def _collision_free(self, sampled_boxes: np.ndarray, existed_boxes: np.ndarray) -> np.ndarray:
         """Mask of sampled boxes whose rotated BEV box overlaps neither the scene nor another sample."""
-        from ...ops.iou3d_nms import iou3d_nms_utils
-
         iou2 = np.asarray(iou3d_nms_utils.boxes_bev_iou_cpu(sampled_boxes[:, 0:7], sampled_boxes[:, 0:7]))
         iou2[range(sampled_boxes.shape[0]), range(sampled_boxes.shape[0])] = 0
         if existed_boxes.shape[0] > 0:

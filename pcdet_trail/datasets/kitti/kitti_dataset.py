@@ -1,4 +1,4 @@
-"""KITTI 3D object detection in OpenPCDet's layout and info format (facts §5.2-5.4, §6.1).
+"""KITTI 3D object detection in OpenPCDet's layout and info format (`pcdet/datasets/kitti/kitti_dataset.py`).
 
 Prepare infos (real KITTI or the simulator's output) with::
 
@@ -18,12 +18,16 @@ from pathlib import Path
 from typing import List, Optional, Union
 
 import numpy as np
+from PIL import Image
 
+from pcdet_trail.utils.errors import ConfigError, MissingFileError, PcdetTrailError
+from pcdet_trail.utils.pickle_io import load_pickle
+from ...ops.roiaware_pool3d import roiaware_pool3d_utils
 from ...utils import box_utils, calibration_kitti, common_utils, object3d_kitti
 from ..dataset import DatasetTemplate, load_dataset_cfg, resolve_data_path
-from ..info_io import load_pickle
-from ..label_ratio import apply_label_ratio
+from ..gt_database import GtDatabaseWriter
 from . import kitti_utils
+from .kitti_object_eval_python import eval as kitti_eval
 
 KITTI_DETECTION_CLASSES = [name for name in object3d_kitti.KITTI_CLASSES if name != "DontCare"]
 GET_ITEMS = ("points", "images", "calib_matricies", "gt_boxes2d")
@@ -37,8 +41,8 @@ class KittiDataset(DatasetTemplate):
         self.check_class_names(KITTI_DETECTION_CLASSES)
         unknown = [k for k in self.dataset_cfg.get("GET_ITEM_LIST", ["points"]) if k not in GET_ITEMS]
         if unknown:
-            raise ValueError(f"KittiDataset: GET_ITEM_LIST entries {unknown} are not supported; "
-                             f"known: {', '.join(GET_ITEMS)}")
+            raise ConfigError(f"KittiDataset: GET_ITEM_LIST entries {unknown} are not supported; "
+                              f"known: {', '.join(GET_ITEMS)}")
         self._set_split_paths(self.dataset_cfg.DATA_SPLIT[self.mode])
         self.kitti_infos = []
         self.include_kitti_data(self.mode)
@@ -57,20 +61,12 @@ class KittiDataset(DatasetTemplate):
     # ------------------------------------------------------------------ infos
     def include_kitti_data(self, mode: str) -> None:
         self.logger.info("Loading KITTI dataset")
-        kitti_infos = []
-        for info_path in self.dataset_cfg.INFO_PATH[mode]:
-            info_path = self.root_path / info_path
-            if not info_path.exists():
-                log = self.logger.info if self.unlabeled else self.logger.warning
-                log(f"KITTI info file not found: {info_path}" + (" (frames listed from ImageSets)" if self.unlabeled
-                                                                  else " (run create_kitti_infos)"))
-                continue
-            kitti_infos.extend(load_pickle(info_path, list))
+        kitti_infos = self.read_info_files(self.dataset_cfg.INFO_PATH[mode], "KITTI", "create_kitti_infos",
+                                           unlabeled_note="frames listed from ImageSets")
         if self.unlabeled:
             kitti_infos = self._unlabeled_infos(kitti_infos)
-        elif self.training:
-            kitti_infos = apply_label_ratio(kitti_infos, self.dataset_cfg, self.training, self.logger)
-            self.restrict_gt_database([info["point_cloud"]["lidar_idx"] for info in kitti_infos])
+        else:
+            kitti_infos = self.select_labelled_infos(kitti_infos, lambda info: info["point_cloud"]["lidar_idx"])
         self.kitti_infos.extend(kitti_infos)
         self.logger.info("Total samples for KITTI dataset: %d" % len(kitti_infos))
 
@@ -79,8 +75,8 @@ class KittiDataset(DatasetTemplate):
         if infos:
             return [{k: v for k, v in info.items() if k != "annos"} for info in infos]
         if self.sample_id_list is None:
-            raise FileNotFoundError(f"UNLABELED KITTI needs {self.root_path / 'ImageSets' / (self.split + '.txt')} "
-                                    f"(or the info files of INFO_PATH)")
+            raise MissingFileError(f"UNLABELED KITTI needs {self.root_path / 'ImageSets' / (self.split + '.txt')} "
+                                   f"(or the info files of INFO_PATH)")
         velodyne = self.root_split_path / "velodyne"
         present = [idx for idx in self.sample_id_list if (velodyne / ("%s.bin" % idx)).exists()]
         if len(present) < len(self.sample_id_list):
@@ -94,12 +90,10 @@ class KittiDataset(DatasetTemplate):
         return kitti_utils.read_points_bin(self.root_split_path / "velodyne" / ("%s.bin" % idx), num_features=4)
 
     def get_image(self, idx: str) -> np.ndarray:
-        """(H, W, 3) float32 RGB in [0, 1] (needs Pillow)."""
-        from PIL import Image
-
+        """(H, W, 3) float32 RGB in [0, 1] (Pillow)."""
         img_file = self.root_split_path / "image_2" / ("%s.png" % idx)
         if not img_file.is_file():
-            raise FileNotFoundError(f"KITTI image not found: {img_file}")
+            raise MissingFileError(f"KITTI image not found: {img_file}")
         return np.asarray(Image.open(img_file).convert("RGB"), dtype=np.float32) / 255.0
 
     def get_image_shape(self, idx: str) -> np.ndarray:
@@ -120,7 +114,7 @@ class KittiDataset(DatasetTemplate):
 
     # ------------------------------------------------------------------ info creation
     def _annotations(self, obj_list: List[object3d_kitti.Object3d], calib) -> dict:
-        """The `annos` dict of an info (facts §5.3); DontCare rows come last in KITTI labels."""
+        """The `annos` dict of an info (OpenPCDet's `get_infos`); DontCare rows come last in KITTI labels."""
         num_gt = len(obj_list)
         annos = {
             "name": np.array([obj.cls_type for obj in obj_list], dtype=str),
@@ -136,25 +130,24 @@ class KittiDataset(DatasetTemplate):
         }
         num_objects = int((annos["name"] != "DontCare").sum())
         annos["index"] = np.array(list(range(num_objects)) + [-1] * (num_gt - num_objects), dtype=np.int32)
-        boxes_camera = np.concatenate([annos["location"][:num_objects], annos["dimensions"][:num_objects],
-                                       annos["rotation_y"][:num_objects, None]], axis=1)
-        annos["gt_boxes_lidar"] = box_utils.boxes3d_kitti_camera_to_lidar(boxes_camera, calib).reshape(-1, 7)
+        annos["gt_boxes_lidar"] = kitti_utils.info_boxes_lidar(annos["location"][:num_objects],
+                                                              annos["dimensions"][:num_objects],
+                                                              annos["rotation_y"][:num_objects], calib)
         return annos
 
     def _count_points_in_boxes(self, idx: str, annos: dict, image_shape: np.ndarray, calib) -> np.ndarray:
-        """(N,) int32 points of the FOV cloud inside each box, -1 for DontCare rows."""
-        from ...ops.roiaware_pool3d import roiaware_pool3d_utils
+        """(N,) int32 camera-FOV points inside each box, -1 for DontCare rows.
 
+        As `pcdet/datasets/kitti/kitti_dataset.py` `get_infos`: the FOV flag in its float32 arithmetic and a
+        Delaunay test on the 8 box corners (`box_utils.in_hull`, faces inclusive, no margin).
+        """
         points = self.get_lidar(idx)
-        fov_points = points[kitti_utils.get_fov_flag_lidar(points, image_shape, calib)]
-        num_points_in_gt = -np.ones(len(annos["name"]), dtype=np.int32)
+        fov_points = points[kitti_utils.info_fov_flag(points, image_shape, calib)]  # (F, 4)
         boxes = annos["gt_boxes_lidar"]
-        if len(boxes) > 0 and len(fov_points) > 0:
-            mask = roiaware_pool3d_utils.points_in_boxes_cpu(
-                np.ascontiguousarray(fov_points[:, 0:3]), np.ascontiguousarray(boxes, dtype=np.float32))
-            num_points_in_gt[:len(boxes)] = np.asarray(mask).sum(axis=1)
-        elif len(boxes) > 0:
-            num_points_in_gt[:len(boxes)] = 0
+        num_points_in_gt = -np.ones(len(annos["name"]), dtype=np.int32)
+        corners = box_utils.boxes_to_corners_3d(boxes)  # (M, 8, 3)
+        for k in range(boxes.shape[0]):
+            num_points_in_gt[k] = box_utils.in_hull(fov_points[:, 0:3], corners[k]).sum()
         return num_points_in_gt
 
     def _process_single_scene(self, sample_idx: str, has_label: bool, count_inside_pts: bool) -> dict:
@@ -175,7 +168,7 @@ class KittiDataset(DatasetTemplate):
         sample_id_list = sample_id_list if sample_id_list is not None else self.sample_id_list
         if sample_id_list is None:
             split_file = self.root_path / "ImageSets" / (self.split + ".txt")
-            raise FileNotFoundError(f"KITTI split list not found: {split_file}")
+            raise MissingFileError(f"KITTI split list not found: {split_file}")
         with futures.ThreadPoolExecutor(max(1, num_workers)) as executor:
             infos = executor.map(lambda idx: self._process_single_scene(idx, has_label, count_inside_pts),
                                  sample_id_list)
@@ -184,14 +177,11 @@ class KittiDataset(DatasetTemplate):
     def create_groundtruth_database(self, info_path: Union[str, Path], used_classes: Optional[List[str]] = None,
                                     split: str = "train") -> dict:
         """`gt_database/<id>_<name>_<i>.bin` (points of the full cloud inside each box, relative to its centre)
-        and `kitti_dbinfos_<split>.pkl` (facts §5.4)."""
-        from ...ops.roiaware_pool3d import roiaware_pool3d_utils
-
+        and `kitti_dbinfos_<split>.pkl` (OpenPCDet's `create_groundtruth_database`)."""
         database_save_path = Path(self.root_path) / ("gt_database" if split == "train" else "gt_database_%s" % split)
         db_info_save_path = Path(self.root_path) / ("kitti_dbinfos_%s.pkl" % split)
-        database_save_path.mkdir(parents=True, exist_ok=True)
+        writer = GtDatabaseWriter(self.root_path, database_save_path, self.logger)
         infos = load_pickle(info_path, list)
-        all_db_infos = {}
         for info in infos:
             sample_idx = info["point_cloud"]["lidar_idx"]
             annos = info["annos"]
@@ -203,26 +193,21 @@ class KittiDataset(DatasetTemplate):
                 np.ascontiguousarray(points[:, 0:3]), np.ascontiguousarray(gt_boxes, dtype=np.float32)))
             for i in range(gt_boxes.shape[0]):
                 name = annos["name"][i]
-                filepath = database_save_path / ("%s_%s_%d.bin" % (sample_idx, name, i))
-                gt_points = points[point_masks[i] > 0].copy()
-                gt_points[:, :3] -= gt_boxes[i, :3]
-                common_utils.atomic_write_bytes(filepath, gt_points.astype(np.float32).tobytes())
-                if used_classes is None or name in used_classes:
-                    db_info = {"name": name, "path": str(filepath.relative_to(self.root_path)),
-                               "image_idx": sample_idx, "gt_idx": i, "box3d_lidar": gt_boxes[i],
-                               "num_points_in_gt": gt_points.shape[0], "difficulty": annos["difficulty"][i],
-                               "bbox": annos["bbox"][i], "score": annos["score"][i]}
-                    all_db_infos.setdefault(name, []).append(db_info)
-        for name, db_list in all_db_infos.items():
-            self.logger.info("Database %s: %d" % (name, len(db_list)))
-        common_utils.atomic_pickle_dump(all_db_infos, db_info_save_path)
-        return all_db_infos
+                path, gt_points = writer.write_object("%s_%s_%d.bin" % (sample_idx, name, i),
+                                                      points[point_masks[i] > 0], gt_boxes[i])
+                if used_classes is None or name in used_classes:  # every object's file, as OpenPCDet
+                    writer.add({"name": name, "path": path, "image_idx": sample_idx, "gt_idx": i,
+                                "box3d_lidar": gt_boxes[i], "num_points_in_gt": gt_points.shape[0],
+                                "difficulty": annos["difficulty"][i], "bbox": annos["bbox"][i],
+                                "score": annos["score"][i]})
+        return writer.save(db_info_save_path)
 
     # ------------------------------------------------------------------ predictions and evaluation
     @staticmethod
     def generate_prediction_dicts(batch_dict: dict, pred_dicts: List[dict], class_names: List[str],
                                   output_path: Optional[Union[str, Path]] = None) -> List[dict]:
-        """Per-frame KITTI det annos (facts §6.1); with `output_path`, one `<frame_id>.txt` per frame in the
+        """Per-frame KITTI det annos (OpenPCDet's `generate_prediction_dicts`); with `output_path`, one
+        `<frame_id>.txt` per frame in the
         KITTI submission format, written atomically."""
         annos = []
         for index, box_dict in enumerate(pred_dicts):
@@ -239,8 +224,6 @@ class KittiDataset(DatasetTemplate):
         """KITTI official metric; frames without a det anno count as having no detections."""
         if len(self.kitti_infos) == 0 or "annos" not in self.kitti_infos[0]:
             return None, {}
-        from .kitti_object_eval_python import eval as kitti_eval
-
         det_by_frame = {str(anno["frame_id"]): anno for anno in det_annos}
         eval_det_annos, missing = [], 0
         for info in self.kitti_infos:
@@ -367,12 +350,12 @@ def main(argv: Optional[List[str]] = None) -> None:
         dataset_cfg = load_dataset_cfg(args.cfg_file)
         data_path = Path(args.data_path).resolve() if args.data_path else resolve_data_path(dataset_cfg.DATA_PATH)
         if not (data_path / "ImageSets").is_dir():
-            raise FileNotFoundError(f"{data_path / 'ImageSets'} not found (expected a KITTI root with ImageSets/, "
-                                    f"training/, testing/)")
+            raise MissingFileError(f"{data_path / 'ImageSets'} not found (expected a KITTI root with ImageSets/, "
+                                   f"training/, testing/)")
         create_kitti_infos(dataset_cfg=dataset_cfg, class_names=["Car", "Pedestrian", "Cyclist"],
                            data_path=data_path, save_path=data_path, workers=args.workers,
                            logger=common_utils.create_logger())
-    except (ValueError, FileNotFoundError) as err:
+    except PcdetTrailError as err:
         raise SystemExit(f"error: {err}") from None
 
 

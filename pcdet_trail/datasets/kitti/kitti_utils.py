@@ -7,6 +7,7 @@ from typing import Dict, List, Optional, Tuple, Union
 
 import numpy as np
 
+from pcdet_trail.utils.errors import DatasetError, MissingFileError
 from ...utils import box_utils
 from ..dataset import check_finite_points
 
@@ -17,12 +18,12 @@ def read_points_bin(bin_file: Union[str, Path], num_features: int = 4) -> np.nda
     """A velodyne `.bin` as float32 (N, num_features); checks the size and that every value is finite."""
     bin_file = Path(bin_file)
     if not bin_file.is_file():
-        raise FileNotFoundError(f"point cloud file not found: {bin_file}")
+        raise MissingFileError(f"point cloud file not found: {bin_file}")
     size = bin_file.stat().st_size
     point_bytes = 4 * num_features
     if size % point_bytes != 0:
-        raise ValueError(f"point cloud file {bin_file}: {size} bytes is not a multiple of {point_bytes} "
-                         f"(expected float32 x {num_features} features per point)")
+        raise DatasetError(f"point cloud file {bin_file}: {size} bytes is not a multiple of {point_bytes} "
+                           f"(expected float32 x {num_features} features per point)")
     points = np.fromfile(str(bin_file), dtype=np.float32).reshape(-1, num_features)
     return check_finite_points(points, bin_file)
 
@@ -31,11 +32,11 @@ def read_png_shape(png_file: Union[str, Path]) -> np.ndarray:
     """(H, W) int32 of a PNG from its IHDR header (no decoding)."""
     png_file = Path(png_file)
     if not png_file.is_file():
-        raise FileNotFoundError(f"KITTI image not found: {png_file} (expected image_2/<id>.png)")
+        raise MissingFileError(f"KITTI image not found: {png_file} (expected image_2/<id>.png)")
     with open(png_file, "rb") as f:
         header = f.read(24)
     if len(header) < 24 or header[:8] != PNG_SIGNATURE or header[12:16] != b"IHDR":
-        raise ValueError(f"image file {png_file} is not a PNG (expected a PNG signature and an IHDR chunk)")
+        raise DatasetError(f"image file {png_file} is not a PNG (expected a PNG signature and an IHDR chunk)")
     width, height = struct.unpack(">II", header[16:24])
     return np.array([height, width], dtype=np.int32)
 
@@ -51,9 +52,9 @@ def read_road_plane(plane_file: Union[str, Path]) -> Optional[np.ndarray]:
     try:
         plane = np.asarray([float(v) for v in lines[3].split()])
     except (IndexError, ValueError):
-        raise ValueError(f"plane file {plane_file}: line 4 must hold 4 numbers a b c d") from None
+        raise DatasetError(f"plane file {plane_file}: line 4 must hold 4 numbers a b c d") from None
     if plane.size != 4:
-        raise ValueError(f"plane file {plane_file}: line 4 has {plane.size} values, expected 4 (a b c d)")
+        raise DatasetError(f"plane file {plane_file}: line 4 has {plane.size} values, expected 4 (a b c d)")
     if plane[1] > 0:  # camera y points down: make the normal point up
         plane = -plane
     return plane / np.linalg.norm(plane[0:3])
@@ -73,6 +74,43 @@ def get_fov_flag_lidar(points: np.ndarray, img_shape: np.ndarray, calib) -> np.n
     inside_u = (pts_img[:, 0] >= 0) & (pts_img[:, 0] < img_shape[1])
     inside_v = (pts_img[:, 1] >= 0) & (pts_img[:, 1] < img_shape[0])
     return inside_u & inside_v & (depth >= 0)
+
+
+def info_fov_flag(points: np.ndarray, img_shape: np.ndarray, calib) -> np.ndarray:
+    """(N,) camera-FOV mask of LiDAR points (N, 3+) for the info counts, in float32 homogeneous coordinates
+    (`lidar_to_rect` then `rect_to_img` of `pcdet/utils/calibration_kitti.py`, as OpenPCDet's `get_infos`), so
+    a point on the image border falls on the same side as there."""
+    pts = np.ascontiguousarray(points[:, 0:3], dtype=np.float32)
+    hom = np.hstack((pts, np.ones((pts.shape[0], 1), dtype=np.float32)))  # (N, 4)
+    pts_rect = np.dot(hom, np.dot(calib.V2C.T, calib.R0.T))  # (N, 3) float32
+    rect_hom = np.hstack((pts_rect, np.ones((pts_rect.shape[0], 1), dtype=np.float32)))  # (N, 4)
+    pts_2d_hom = np.dot(rect_hom, calib.P2.T)  # (N, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pts_img = (pts_2d_hom[:, 0:2].T / rect_hom[:, 2]).T  # (N, 2)
+    depth = pts_2d_hom[:, 2] - calib.P2.T[3, 2]
+    inside_u = (pts_img[:, 0] >= 0) & (pts_img[:, 0] < img_shape[1])
+    inside_v = (pts_img[:, 1] >= 0) & (pts_img[:, 1] < img_shape[0])
+    return inside_u & inside_v & (depth >= 0)
+
+
+def info_boxes_lidar(location: np.ndarray, dimensions: np.ndarray, rotation_y: np.ndarray, calib) -> np.ndarray:
+    """(N, 7) float64 `gt_boxes_lidar` of a KITTI info from label fields (N, 3) float32, (N, 3) l, h, w and (N,).
+
+    The centre is mapped to the LiDAR frame in float32 homogeneous coordinates through the inverse of
+    R0 @ Tr_velo_to_cam, the arithmetic of `pcdet/utils/calibration_kitti.py` `rect_to_lidar` that
+    `pcdet/datasets/kitti/kitti_dataset.py` `get_infos` uses, so the infos equal OpenPCDet's bit for bit.
+    """
+    location = np.asarray(location, dtype=np.float32).reshape(-1, 3)
+    r0_ext, v2c_ext = np.eye(4, dtype=np.float32), np.eye(4, dtype=np.float32)  # (4, 4) each
+    r0_ext[:3, :3] = calib.R0
+    v2c_ext[:3, :] = calib.V2C
+    hom = np.hstack((location, np.ones((location.shape[0], 1), dtype=np.float32)))  # (N, 4)
+    center = np.dot(hom, np.linalg.inv(np.dot(r0_ext, v2c_ext).T))[:, 0:3]  # (N, 3) float32
+    dims = np.asarray(dimensions).reshape(-1, 3)
+    length, height, width = dims[:, 0:1], dims[:, 1:2], dims[:, 2:3]
+    center[:, 2] += height[:, 0] / 2
+    heading = -(np.pi / 2 + np.asarray(rotation_y).reshape(-1, 1))
+    return np.concatenate([center, length, width, height, heading], axis=1)
 
 
 def empty_prediction_dict(num_samples: int = 0) -> Dict[str, np.ndarray]:

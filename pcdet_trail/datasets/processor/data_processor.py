@@ -11,6 +11,8 @@ from typing import Callable, Optional
 import numpy as np
 import torch
 
+from pcdet_trail.utils.errors import ConfigError
+from ...ops.voxel import PointToVoxel
 from ...utils import box_utils, common_utils
 
 FAR_POINT_DEPTH = 40.0  # sample_points keeps every point at least this far (metres), as OpenPCDet
@@ -28,8 +30,8 @@ class DataProcessor:
         self.data_processor_queue = []
         for cur_cfg in processor_configs:
             if not hasattr(self, cur_cfg["NAME"]) or cur_cfg["NAME"].startswith("_"):
-                raise ValueError(f"DATA_PROCESSOR NAME '{cur_cfg['NAME']}' is unknown; known: "
-                                 f"{', '.join(self.known_processors())}")
+                raise ConfigError(f"DATA_PROCESSOR NAME '{cur_cfg['NAME']}' is unknown; known: "
+                                  f"{', '.join(self.known_processors())}")
             self.data_processor_queue.append(getattr(self, cur_cfg["NAME"])(config=cur_cfg))
 
     @staticmethod
@@ -83,8 +85,6 @@ class DataProcessor:
         return data_dict
 
     def _build_voxel_generator(self, config) -> Callable:
-        from ...ops.voxel import PointToVoxel
-
         return PointToVoxel(
             vsize_xyz=list(config["VOXEL_SIZE"]), coors_range_xyz=list(self.point_cloud_range),
             num_point_features=self.num_point_features,

@@ -4,6 +4,7 @@ from __future__ import annotations
 from typing import Optional, Tuple, Union
 
 import numpy as np
+from pcdet_trail.utils.errors import ConfigError, DatasetError
 
 ENCODINGS = ("absolute_coordinates_encoding",)
 
@@ -18,15 +19,15 @@ class PointFeatureEncoder:
         self.used_feature_list = list(config["used_feature_list"])
         self.point_cloud_range = point_cloud_range
         if self.src_feature_list[0:3] != ["x", "y", "z"]:
-            raise ValueError(f"POINT_FEATURE_ENCODING.src_feature_list must start with x, y, z, "
-                             f"got {self.src_feature_list}")
+            raise ConfigError(f"POINT_FEATURE_ENCODING.src_feature_list must start with x, y, z, "
+                              f"got {self.src_feature_list}")
         unknown = [f for f in self.used_feature_list if f not in self.src_feature_list]
         if unknown:
-            raise ValueError(f"POINT_FEATURE_ENCODING.used_feature_list has {unknown} not in "
-                             f"src_feature_list {self.src_feature_list}")
+            raise ConfigError(f"POINT_FEATURE_ENCODING.used_feature_list has {unknown} not in "
+                              f"src_feature_list {self.src_feature_list}")
         if config["encoding_type"] not in ENCODINGS:
-            raise ValueError(f"POINT_FEATURE_ENCODING.encoding_type '{config['encoding_type']}' is unknown; "
-                             f"known: {', '.join(ENCODINGS)}")
+            raise ConfigError(f"POINT_FEATURE_ENCODING.encoding_type '{config['encoding_type']}' is unknown; "
+                              f"known: {', '.join(ENCODINGS)}")
 
     @property
     def num_point_features(self) -> int:
@@ -45,8 +46,8 @@ class PointFeatureEncoder:
         if points is None:
             return len(self.used_feature_list)
         if points.shape[-1] != len(self.src_feature_list):
-            raise ValueError(f"points have {points.shape[-1]} columns, POINT_FEATURE_ENCODING.src_feature_list "
-                             f"expects {len(self.src_feature_list)} ({self.src_feature_list})")
+            raise DatasetError(f"points have {points.shape[-1]} columns, POINT_FEATURE_ENCODING.src_feature_list "
+                               f"expects {len(self.src_feature_list)} ({self.src_feature_list})")
         columns = [0, 1, 2] + [self.src_feature_list.index(f) for f in self.used_feature_list
                                if f not in ("x", "y", "z")]
         return points[:, columns], True

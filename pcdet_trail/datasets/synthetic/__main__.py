@@ -1,4 +1,4 @@
-"""LiDAR simulator command line: writes a KITTI or Waymo (OpenPCDet processed) dataset.
+"""LiDAR simulator command line: writes a KITTI, Waymo (OpenPCDet processed) or custom-layout dataset.
 
     python -m pcdet_trail.datasets.synthetic --out data/kitti --format kitti --frames 100 --seed 0 --create_infos
 
@@ -20,16 +20,21 @@ from pathlib import Path
 from typing import List, Optional
 
 from ...utils import common_utils
-from . import kitti_writer, sensor, waymo_writer
+from ...utils.errors import PcdetTrailError
+from . import custom_writer, kitti_writer, sensor, waymo_writer
 
-DATASET_CFGS = {"kitti": "cfgs/dataset_configs/kitti_dataset.yaml", "waymo": "cfgs/dataset_configs/waymo_dataset.yaml"}
+DATASET_CFGS = {"kitti": "cfgs/dataset_configs/kitti_dataset.yaml", "waymo": "cfgs/dataset_configs/waymo_dataset.yaml",
+                "custom": "cfgs/dataset_configs/custom_dataset.yaml"}
 
 
 def parse_args(argv: Optional[List[str]]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m pcdet_trail.datasets.synthetic", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", required=True, help="output dataset root (e.g. data/kitti)")
-    parser.add_argument("--format", choices=["kitti", "waymo"], default="kitti")
+    parser.add_argument("--format", choices=["kitti", "waymo", "custom"], default="kitti",
+                        help="custom: OpenPCDet's CustomDataset layout (points/*.npy, labels/*.txt, ImageSets/)")
+    parser.add_argument("--no_labels", action="store_true",
+                        help="custom: write points/ only (unlabelled scans for UNLABELED: True pre-training)")
     parser.add_argument("--frames", type=int, default=100, help="labelled frames (KITTI: training/, split train/val)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--test_frames", type=int, default=None,
@@ -51,6 +56,8 @@ def parse_args(argv: Optional[List[str]]) -> argparse.Namespace:
         parser.error("--car_density must be > 0")
     if args.test_frames is not None and args.test_frames < 0:
         parser.error("--test_frames must be >= 0")
+    if args.no_labels and (args.format != "custom" or args.create_infos):
+        parser.error("--no_labels goes with --format custom and without --create_infos (unlabelled scans need none)")
     return args
 
 
@@ -63,6 +70,10 @@ def create_infos(fmt: str, out: Path) -> None:
         from ..kitti.kitti_dataset import create_kitti_infos
 
         create_kitti_infos(dataset_cfg, ["Car", "Pedestrian", "Cyclist"], out, out, workers=2, logger=logger)
+    elif fmt == "custom":
+        from ..custom.custom_dataset import create_custom_infos
+
+        create_custom_infos(dataset_cfg, ["Vehicle", "Pedestrian", "Cyclist"], out, out, workers=2, logger=logger)
     else:
         from ..waymo.waymo_dataset import create_waymo_infos
 
@@ -78,6 +89,9 @@ def main(argv: Optional[List[str]] = None) -> None:
         test_frames = args.test_frames if args.test_frames is not None else max(1, args.frames // 10)
         kitti_writer.write_dataset(out, args.frames, test_frames, args.seed, sensor.hdl64e(args.azimuth_steps),
                                    dontcare=not args.no_dontcare, car_density=args.car_density)
+    elif args.format == "custom":
+        custom_writer.write_dataset(out, args.frames, args.seed, sensor.waymo_top(args.azimuth_steps),
+                                    with_labels=not args.no_labels, car_density=args.car_density)
     else:
         waymo_writer.write_dataset(out, args.frames, args.seed, args.frames_per_sequence,
                                    sensor.waymo_top(args.azimuth_steps), car_density=args.car_density)
@@ -85,7 +99,7 @@ def main(argv: Optional[List[str]] = None) -> None:
     if args.create_infos:
         try:
             create_infos(args.format, out)
-        except (ValueError, FileNotFoundError) as err:
+        except PcdetTrailError as err:
             sys.exit(f"error: {err}")
 
 

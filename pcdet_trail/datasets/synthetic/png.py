@@ -1,29 +1,23 @@
-"""A minimal PNG encoder (8-bit RGB, no filtering) so the simulator needs no imaging library."""
+"""PNG images of the simulator (8-bit RGB), written with Pillow."""
 from __future__ import annotations
 
-import struct
-import zlib
+import io
 from pathlib import Path
 from typing import Union
 
 import numpy as np
+from PIL import Image
 
 from ...utils import common_utils
 
 
-def _chunk(kind: bytes, data: bytes) -> bytes:
-    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
-
-
 def encode_png(rgb: np.ndarray, level: int = 6) -> bytes:
-    """(H, W, 3) uint8 -> PNG bytes (deterministic for a given zlib)."""
+    """(H, W, 3) uint8 -> PNG bytes (the same bytes for the same image and Pillow / zlib)."""
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ValueError(f"encode_png expects (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
-    height, width = rgb.shape[:2]
-    rows = np.concatenate([np.zeros((height, 1), dtype=np.uint8), rgb.reshape(height, width * 3)], axis=1)
-    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)  # 8-bit, truecolour, no interlace
-    return (b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", header) + _chunk(b"IDAT", zlib.compress(rows.tobytes(), level))
-            + _chunk(b"IEND", b""))
+    buffer = io.BytesIO()
+    Image.fromarray(rgb).save(buffer, format="PNG", compress_level=level)
+    return buffer.getvalue()
 
 
 def write_png(path: Union[str, Path], rgb: np.ndarray) -> None:

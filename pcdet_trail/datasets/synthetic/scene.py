@@ -11,6 +11,7 @@ from typing import List, Optional, Tuple
 
 import numpy as np
 
+from pcdet_trail.utils.errors import UsageError
 from .raycast import Primitive
 
 # (l, w, h) ranges in metres, KITTI-like
@@ -268,7 +269,7 @@ def street_scene(rng: np.random.Generator, ground_z0: float, slope: float, x_ran
     1.0 is the default traffic, and gives the same scene for a seed as before the knob existed.
     """
     if car_density <= 0:
-        raise ValueError(f"car_density must be > 0, got {car_density}")
+        raise UsageError(f"car_density must be > 0, got {car_density}")
     road = random_road(rng)
     if car_density > 1.0:  # denser traffic: the widest road, parking strips on both sides
         road.num_lanes, road.parking = 4, 2.4

@@ -1,4 +1,5 @@
-"""Waymo Open Dataset from OpenPCDet's processed layout (facts §5.6; see waymo_utils for the layout).
+"""Waymo Open Dataset from OpenPCDet's processed layout (`pcdet/datasets/waymo/waymo_dataset.py`; see waymo_utils
+for the layout).
 
 Create the combined infos and the GT database (from real processed data or the simulator's output)::
 
@@ -18,12 +19,18 @@ from pathlib import Path
 from typing import List, Optional, Union
 
 import numpy as np
+import torch
 
+from pcdet_trail.utils.errors import ConfigError, DatasetError, PcdetTrailError
+from pcdet_trail.utils.pickle_io import load_pickle
+from ...ops.roiaware_pool3d import roiaware_pool3d_utils
 from ...utils import box_utils, common_utils
 from ..dataset import DatasetTemplate, load_dataset_cfg, resolve_data_path
-from ..info_io import load_pickle
-from ..label_ratio import apply_label_ratio
+from ..gt_database import GtDatabaseWriter
+from ..kitti import kitti_utils
+from ..kitti.kitti_object_eval_python import eval as kitti_eval
 from . import waymo_utils
+from .waymo_eval import OpenPCDetWaymoDetectionMetricsEstimator
 
 MAP_NAME_TO_KITTI = {"Vehicle": "Car", "Pedestrian": "Pedestrian", "Cyclist": "Cyclist", "Sign": "Sign",
                      "Car": "Car"}
@@ -70,10 +77,9 @@ class WaymoDataset(DatasetTemplate):
             self.logger.info("Total sampled samples for Waymo dataset: %d" % len(waymo_infos))
         if self.unlabeled:
             waymo_infos = [{k: v for k, v in info.items() if k != "annos"} for info in waymo_infos]
-        elif self.training:
-            waymo_infos = apply_label_ratio(waymo_infos, self.dataset_cfg, self.training, self.logger)
-            self.restrict_gt_database([(info["point_cloud"]["lidar_sequence"], int(info["point_cloud"]["sample_idx"]))
-                                       for info in waymo_infos])
+        else:
+            waymo_infos = self.select_labelled_infos(
+                waymo_infos, lambda info: (info["point_cloud"]["lidar_sequence"], int(info["point_cloud"]["sample_idx"])))
         self.infos.extend(waymo_infos)
 
     def get_lidar(self, sequence_name: str, sample_idx: int) -> np.ndarray:
@@ -114,7 +120,7 @@ class WaymoDataset(DatasetTemplate):
             gt_boxes_lidar = box_utils.boxes3d_kitti_fakelidar_to_lidar(gt_boxes_lidar)
         if self.dataset_cfg.get("TRAIN_WITH_SPEED", False):
             if gt_boxes_lidar.shape[-1] != 9:
-                raise ValueError(f"TRAIN_WITH_SPEED needs (N, 9) gt_boxes_lidar, got {gt_boxes_lidar.shape}")
+                raise DatasetError(f"TRAIN_WITH_SPEED needs (N, 9) gt_boxes_lidar, got {gt_boxes_lidar.shape}")
         else:
             gt_boxes_lidar = gt_boxes_lidar[:, 0:7]
         names, num_points = annos["name"], annos.get("num_points_in_gt", None)
@@ -148,12 +154,9 @@ class WaymoDataset(DatasetTemplate):
             return self._kitti_eval(eval_det_annos, eval_gt_annos, class_names)
         if metric == "waymo":
             return self._waymo_eval(eval_det_annos, eval_gt_annos, class_names)
-        raise ValueError(f"WaymoDataset.evaluation: eval_metric must be 'kitti' or 'waymo', got '{metric}'")
+        raise ConfigError(f"WaymoDataset.evaluation: eval_metric must be 'kitti' or 'waymo', got '{metric}'")
 
     def _kitti_eval(self, eval_det_annos, eval_gt_annos, class_names):
-        from ..kitti import kitti_utils
-        from ..kitti.kitti_object_eval_python import eval as kitti_eval
-
         kitti_utils.transform_annotations_to_kitti_format(eval_det_annos, map_name_to_kitti=MAP_NAME_TO_KITTI)
         kitti_utils.transform_annotations_to_kitti_format(
             eval_gt_annos, map_name_to_kitti=MAP_NAME_TO_KITTI,
@@ -163,8 +166,6 @@ class WaymoDataset(DatasetTemplate):
                                                    current_classes=kitti_class_names)
 
     def _waymo_eval(self, eval_det_annos, eval_gt_annos, class_names):
-        from .waymo_eval import OpenPCDetWaymoDetectionMetricsEstimator
-
         evaluator = OpenPCDetWaymoDetectionMetricsEstimator()
         ap_dict = evaluator.waymo_evaluation(eval_det_annos, eval_gt_annos, class_name=class_names,
                                              distance_thresh=1000,
@@ -183,16 +184,14 @@ class WaymoDataset(DatasetTemplate):
                                     split: str = "train", sampled_interval: int = 1,
                                     processed_data_tag: Optional[str] = None) -> dict:
         """OpenPCDet's Waymo database: Vehicles from every 4th info, Pedestrians from every 2nd, all Cyclists."""
-        from ...ops.roiaware_pool3d import roiaware_pool3d_utils
-
         tag = processed_data_tag or self.dataset_cfg.PROCESSED_DATA_TAG
         stem = "%s_gt_database_%s_sampled_%d" % (tag, split, sampled_interval)
         database_save_path = save_path / stem
         db_info_save_path = save_path / ("%s_waymo_dbinfos_%s_sampled_%d.pkl" % (tag, split, sampled_interval))
         db_data_save_path = save_path / ("%s_global.npy" % stem)
-        database_save_path.mkdir(parents=True, exist_ok=True)
+        writer = GtDatabaseWriter(self.root_path, database_save_path, self.logger)
         infos = load_pickle(info_path, list)
-        all_db_infos, stacked_gt_points, offset = {}, [], 0
+        stacked_gt_points, offset = [], 0
         for k in range(0, len(infos), sampled_interval):
             info = infos[k]
             sequence_name, sample_idx = info["point_cloud"]["lidar_sequence"], info["point_cloud"]["sample_idx"]
@@ -206,25 +205,22 @@ class WaymoDataset(DatasetTemplate):
             if gt_boxes.shape[0] == 0:
                 continue
             points = self.get_lidar(sequence_name, sample_idx)
-            masks = np.asarray(roiaware_pool3d_utils.points_in_boxes_cpu(
-                np.ascontiguousarray(points[:, 0:3]), np.ascontiguousarray(gt_boxes[:, 0:7], dtype=np.float32)))
+            # as OpenPCDet: each point goes to the first box holding it (points_in_boxes_gpu, margin 1e-5)
+            box_idxs_of_pts = roiaware_pool3d_utils.points_in_boxes_gpu(
+                torch.from_numpy(np.ascontiguousarray(points[:, 0:3], dtype=np.float32))[None],
+                torch.from_numpy(np.ascontiguousarray(gt_boxes[:, 0:7], dtype=np.float32))[None])[0].numpy()  # (N,)
             for i in range(gt_boxes.shape[0]):
                 if used_classes is not None and names[i] not in used_classes:
                     continue
-                filepath = database_save_path / ("%s_%04d_%s_%d.bin" % (sequence_name, sample_idx, names[i], i))
-                gt_points = points[masks[i] > 0].astype(np.float32)
-                gt_points[:, :3] -= gt_boxes[i, :3]
-                common_utils.atomic_write_bytes(filepath, gt_points.tobytes())
-                db_info = {"name": names[i], "path": str(filepath.relative_to(self.root_path)),
-                           "sequence_name": sequence_name, "sample_idx": sample_idx, "gt_idx": i,
-                           "box3d_lidar": gt_boxes[i], "num_points_in_gt": gt_points.shape[0],
-                           "difficulty": difficulty[i], "global_data_offset": [offset, offset + gt_points.shape[0]]}
+                path, gt_points = writer.write_object(
+                    "%s_%04d_%s_%d.bin" % (sequence_name, sample_idx, names[i], i),
+                    points[box_idxs_of_pts == i], gt_boxes[i])
+                writer.add({"name": names[i], "path": path, "sequence_name": sequence_name, "sample_idx": sample_idx,
+                            "gt_idx": i, "box3d_lidar": gt_boxes[i], "num_points_in_gt": gt_points.shape[0],
+                            "difficulty": difficulty[i], "global_data_offset": [offset, offset + gt_points.shape[0]]})
                 offset += gt_points.shape[0]
                 stacked_gt_points.append(gt_points)
-                all_db_infos.setdefault(names[i], []).append(db_info)
-        for name, db_list in all_db_infos.items():
-            self.logger.info("Database %s: %d" % (name, len(db_list)))
-        common_utils.atomic_pickle_dump(all_db_infos, db_info_save_path)
+        all_db_infos = writer.save(db_info_save_path)
         stacked = np.concatenate(stacked_gt_points, axis=0) if stacked_gt_points else np.zeros((0, 5), np.float32)
         buffer = io.BytesIO()
         np.save(buffer, stacked)
@@ -281,7 +277,7 @@ def main(argv: Optional[List[str]] = None) -> None:
             dataset.create_groundtruth_database(
                 info_path=data_path / ("%s_infos_train.pkl" % args.processed_data_tag), save_path=data_path,
                 used_classes=["Vehicle", "Pedestrian", "Cyclist"], processed_data_tag=args.processed_data_tag)
-    except (ValueError, FileNotFoundError) as err:
+    except PcdetTrailError as err:
         raise SystemExit(f"error: {err}") from None
 
 

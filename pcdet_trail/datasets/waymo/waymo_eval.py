@@ -28,8 +28,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import pickle
-from pathlib import Path
 from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
@@ -38,6 +36,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from pcdet_trail.ops.iou3d_nms.iou3d_nms_utils import boxes_bev_intersection
+from pcdet_trail.utils.errors import DatasetError, PcdetTrailError, UsageError
+from pcdet_trail.utils.pickle_io import load_pickle
 
 WAYMO_CLASSES = ["unknown", "Vehicle", "Pedestrian", "Sign", "Cyclist"]
 WAYMO_TYPE_NAMES = {1: "VEHICLE", 2: "PEDESTRIAN", 3: "SIGN", 4: "CYCLIST"}
@@ -264,7 +264,7 @@ def _fakelidar_to_lidar(boxes: np.ndarray) -> np.ndarray:
 def _type_index(names: Sequence[str], where: str) -> List[int]:
     unknown = sorted({str(n) for n in names} - set(WAYMO_CLASSES))
     if unknown:
-        raise ValueError(f"{where}: unknown Waymo class name(s) {unknown}; expected names in {WAYMO_CLASSES}")
+        raise DatasetError(f"{where}: unknown Waymo class name(s) {unknown}; expected names in {WAYMO_CLASSES}")
     return [WAYMO_CLASSES.index(n) for n in names]
 
 
@@ -274,7 +274,7 @@ def _boxes_array(value, num: int, where: str) -> np.ndarray:
     if arr.size == 0 and num == 0:
         return np.zeros((0, 7))
     if arr.ndim != 2 or arr.shape[0] != num or arr.shape[1] < 7:
-        raise ValueError(f"{where}: expected shape ({num}, 7+) [x, y, z, dx, dy, dz, heading, ...], got {arr.shape}")
+        raise DatasetError(f"{where}: expected shape ({num}, 7+) [x, y, z, dx, dy, dz, heading, ...], got {arr.shape}")
     return arr[:, :7]
 
 
@@ -285,7 +285,7 @@ def _concat(parts: List[np.ndarray], dtype) -> np.ndarray:
 def _require(info: dict, keys: Sequence[str], where: str) -> None:
     missing = [k for k in keys if k not in info]
     if missing:
-        raise ValueError(f"{where} is missing key(s) {missing}")
+        raise DatasetError(f"{where} is missing key(s) {missing}")
 
 
 class OpenPCDetWaymoDetectionMetricsEstimator:
@@ -307,8 +307,8 @@ class OpenPCDetWaymoDetectionMetricsEstimator:
             if is_gt:
                 _require(info, ["name", "gt_boxes_lidar", "difficulty"], where)
                 if "num_points_in_gt" not in info:
-                    raise ValueError(f"{where} has no 'num_points_in_gt': re-create the Waymo infos "
-                                     "(needed to split LEVEL_1 / LEVEL_2)")
+                    raise DatasetError(f"{where} has no 'num_points_in_gt': re-create the Waymo infos "
+                                       "(needed to split LEVEL_1 / LEVEL_2)")
                 names = np.asarray(info["name"])
                 points = np.asarray(info["num_points_in_gt"])
                 level = np.asarray(info["difficulty"]).astype(np.int64).copy()
@@ -349,8 +349,8 @@ class OpenPCDetWaymoDetectionMetricsEstimator:
         under 'annos'), in the same frame order. Scores above 1 are squashed by a sigmoid.
         """
         if len(prediction_infos) != len(gt_infos):
-            raise ValueError(f"prediction_infos and gt_infos need one entry per frame each, "
-                             f"got {len(prediction_infos)} vs {len(gt_infos)}")
+            raise DatasetError(f"prediction_infos and gt_infos need one entry per frame each, "
+                               f"got {len(prediction_infos)} vs {len(gt_infos)}")
         pd_frame, pd_boxes, pd_type, pd_score, _, _ = self.generate_waymo_type_results(
             prediction_infos, class_name, is_gt=False)
         gt_frame, gt_boxes, gt_type, _, _, gt_diff = self.generate_waymo_type_results(
@@ -370,13 +370,6 @@ class OpenPCDetWaymoDetectionMetricsEstimator:
         return {key: [value] for key, value in metrics.items()}
 
 
-def _load_pickle(path: str, what: str):
-    if not Path(path).is_file():
-        raise FileNotFoundError(f"{what}: no such file {path}")
-    with open(path, "rb") as f:
-        return pickle.load(f)
-
-
 def main(argv: Sequence[str] = None) -> Dict[str, List[float]]:
     parser = argparse.ArgumentParser(description="Waymo AP / APH of OpenPCDet result.pkl against Waymo infos")
     parser.add_argument("--pred_infos", type=str, required=True, help="result.pkl (list of per-frame det annos)")
@@ -385,9 +378,9 @@ def main(argv: Sequence[str] = None) -> Dict[str, List[float]]:
     parser.add_argument("--sampled_interval", type=int, default=5, help="sampled interval for GT sequences")
     args = parser.parse_args(argv)
     if args.sampled_interval < 1:
-        raise ValueError(f"--sampled_interval must be >= 1, got {args.sampled_interval}")
-    pred_infos = _load_pickle(args.pred_infos, "--pred_infos")
-    gt_infos = _load_pickle(args.gt_infos, "--gt_infos")
+        raise UsageError(f"--sampled_interval must be >= 1, got {args.sampled_interval}")
+    pred_infos = load_pickle(args.pred_infos, list, what="--pred_infos")
+    gt_infos = load_pickle(args.gt_infos, list, what="--gt_infos")
     gt_annos = []
     for info in gt_infos[::args.sampled_interval]:
         _require(info, ["annos"], "--gt_infos entry")
@@ -401,5 +394,5 @@ def main(argv: Sequence[str] = None) -> Dict[str, List[float]]:
 if __name__ == "__main__":
     try:
         main()
-    except (ValueError, FileNotFoundError) as err:  # bad input: one line, no traceback
+    except PcdetTrailError as err:  # bad input: one line, no traceback
         raise SystemExit(f"waymo_eval: error: {err}")

@@ -1,4 +1,5 @@
-"""Readers and writers of OpenPCDet's processed Waymo layout (facts §5.6); no TFRecord reading.
+"""Readers and writers of OpenPCDet's processed Waymo layout (`pcdet/datasets/waymo/waymo_utils.py`); no TFRecord
+reading.
 
     <root>/ImageSets/{train,val}.txt                 sequence names (a `.tfrecord` suffix is stripped)
     <root>/<tag>/<sequence>/%04d.npy                 float32 (N, 6) x, y, z, intensity, elongation, NLZ_flag
@@ -13,6 +14,7 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
+from pcdet_trail.utils.errors import DatasetError, MissingFileError
 from ...utils import common_utils
 from ..dataset import check_finite_points
 
@@ -48,8 +50,8 @@ def sequence_info_path(data_path: Path, sequence_name: str) -> Path:
 
 def read_split_file(split_file: Path) -> List[str]:
     if not split_file.is_file():
-        raise FileNotFoundError(f"Waymo split list not found: {split_file} (expected ImageSets/<split>.txt "
-                                f"with one sequence name per line)")
+        raise MissingFileError(f"Waymo split list not found: {split_file} (expected ImageSets/<split>.txt "
+                               f"with one sequence name per line)")
     with open(split_file, "r") as f:
         return [sequence_name_from_entry(x) for x in f.readlines() if x.strip()]
 
@@ -57,11 +59,11 @@ def read_split_file(split_file: Path) -> List[str]:
 def read_points_npy(npy_file: Path) -> np.ndarray:
     """A processed frame as float32 (N, 6); checks the shape and that every value is finite."""
     if not npy_file.is_file():
-        raise FileNotFoundError(f"Waymo point file not found: {npy_file}")
+        raise MissingFileError(f"Waymo point file not found: {npy_file}")
     points = np.load(npy_file)
     if points.ndim != 2 or points.shape[1] < NUM_POINT_COLUMNS:
-        raise ValueError(f"Waymo point file {npy_file}: shape {points.shape}, expected (N, {NUM_POINT_COLUMNS}) "
-                         f"x, y, z, intensity, elongation, NLZ_flag")
+        raise DatasetError(f"Waymo point file {npy_file}: shape {points.shape}, expected (N, {NUM_POINT_COLUMNS}) "
+                           f"x, y, z, intensity, elongation, NLZ_flag")
     return check_finite_points(points.astype(np.float32, copy=False), npy_file)
 
 

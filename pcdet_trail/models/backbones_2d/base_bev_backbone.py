@@ -3,6 +3,7 @@ from typing import List, Tuple
 
 import torch
 import torch.nn as nn
+from pcdet_trail.utils.errors import ConfigError
 
 
 def _bn(channels: int) -> nn.BatchNorm2d:
@@ -15,8 +16,8 @@ def _level_cfg(model_cfg) -> Tuple[List[int], List[int], List[int]]:
         return [], [], []
     lists = [list(model_cfg[k]) for k in ('LAYER_NUMS', 'LAYER_STRIDES', 'NUM_FILTERS')]
     if not len(lists[0]) == len(lists[1]) == len(lists[2]):
-        raise ValueError(f"BaseBEVBackbone: LAYER_NUMS, LAYER_STRIDES and NUM_FILTERS must have one length, "
-                         f"got {lists[0]}, {lists[1]}, {lists[2]}")
+        raise ConfigError(f"BaseBEVBackbone: LAYER_NUMS, LAYER_STRIDES and NUM_FILTERS must have one length, "
+                          f"got {lists[0]}, {lists[1]}, {lists[2]}")
     return lists[0], lists[1], lists[2]
 
 
@@ -26,10 +27,10 @@ def _upsample_cfg(model_cfg) -> Tuple[List[float], List[int]]:
         return [], []
     strides, filters = list(model_cfg['UPSAMPLE_STRIDES']), list(model_cfg['NUM_UPSAMPLE_FILTERS'])
     if len(strides) != len(filters):
-        raise ValueError(f"BaseBEVBackbone: UPSAMPLE_STRIDES and NUM_UPSAMPLE_FILTERS must have one length, "
-                         f"got {strides} and {filters}")
+        raise ConfigError(f"BaseBEVBackbone: UPSAMPLE_STRIDES and NUM_UPSAMPLE_FILTERS must have one length, "
+                          f"got {strides} and {filters}")
     if any(s <= 0 for s in strides):
-        raise ValueError(f"BaseBEVBackbone: UPSAMPLE_STRIDES must be > 0, got {strides}")
+        raise ConfigError(f"BaseBEVBackbone: UPSAMPLE_STRIDES must be > 0, got {strides}")
     return strides, filters
 
 

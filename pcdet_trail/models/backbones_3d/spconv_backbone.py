@@ -11,6 +11,7 @@ import torch
 import torch.nn as nn
 
 from pcdet_trail.ops import spconv
+from pcdet_trail.utils.errors import ConfigError
 
 IntOrTriple = Union[int, Sequence[int]]
 NormFn = Callable[[int], nn.Module]
@@ -78,7 +79,7 @@ def _sparse_shape(grid_size) -> np.ndarray:
     """[Z + 1, Y, X] from grid_size [X, Y, Z]: the extra z layer lets the strided convs end at D = 2."""
     grid = np.asarray(grid_size, dtype=np.int64)
     if grid.shape != (3,):
-        raise ValueError(f"grid_size must be [X, Y, Z] voxel counts, got {grid_size!r}")
+        raise ConfigError(f"grid_size must be [X, Y, Z] voxel counts, got {grid_size!r}")
     return grid[::-1] + [1, 0, 0]
 
 

@@ -9,6 +9,7 @@ import torch
 import torch.nn as nn
 
 from pcdet_trail.utils import box_coder_utils, common_utils, loss_utils
+from pcdet_trail.utils.errors import ConfigError
 from .target_assigner.anchor_generator import AnchorGenerator
 from .target_assigner.axis_aligned_target_assigner import AxisAlignedTargetAssigner
 
@@ -26,8 +27,8 @@ class AnchorHeadTemplate(nn.Module):
         anchor_target_cfg = self.model_cfg.TARGET_ASSIGNER_CONFIG
         coder_name = anchor_target_cfg.BOX_CODER
         if not hasattr(box_coder_utils, coder_name):
-            raise ValueError(f"TARGET_ASSIGNER_CONFIG.BOX_CODER '{coder_name}' is not a box coder of "
-                             f"pcdet_trail.utils.box_coder_utils")
+            raise ConfigError(f"TARGET_ASSIGNER_CONFIG.BOX_CODER '{coder_name}' is not a box coder of "
+                              f"pcdet_trail.utils.box_coder_utils")
         self.box_coder = getattr(box_coder_utils, coder_name)(
             num_dir_bins=anchor_target_cfg.get('NUM_DIR_BINS', 6),
             **anchor_target_cfg.get('BOX_CODER_CONFIG', {})
@@ -51,6 +52,17 @@ class AnchorHeadTemplate(nn.Module):
         """Per anchor set: (nz, ny, nx, n_size, n_rot, code_size), on the module's device."""
         return [getattr(self, f'_anchors_{i}') for i in range(self._num_anchor_sets)]
 
+    @anchors.setter
+    def anchors(self, anchors: Sequence[torch.Tensor]) -> None:
+        """`head.anchors = [...]` as in OpenPCDet; the tensors stay non-persistent buffers (follow `.to()`)."""
+        if isinstance(anchors, torch.Tensor) or not all(isinstance(a, torch.Tensor) for a in anchors):
+            raise TypeError("head.anchors must be a list of tensors (one per anchor set)")
+        for i in range(self._num_anchor_sets):
+            delattr(self, f'_anchors_{i}')
+        self._num_anchor_sets = len(anchors)
+        for i, anchor in enumerate(anchors):
+            self.register_buffer(f'_anchors_{i}', anchor, persistent=False)
+
     @staticmethod
     def generate_anchors(anchor_generator_cfg, grid_size, point_cloud_range,
                          anchor_ndim: int = 7) -> Tuple[List[torch.Tensor], List[int]]:
@@ -66,8 +78,8 @@ class AnchorHeadTemplate(nn.Module):
 
     def get_target_assigner(self, anchor_target_cfg):
         if anchor_target_cfg.NAME != 'AxisAlignedTargetAssigner':
-            raise ValueError(f"TARGET_ASSIGNER_CONFIG.NAME '{anchor_target_cfg.NAME}' is not supported; "
-                             f"expected 'AxisAlignedTargetAssigner'")
+            raise ConfigError(f"TARGET_ASSIGNER_CONFIG.NAME '{anchor_target_cfg.NAME}' is not supported; "
+                              f"expected 'AxisAlignedTargetAssigner'")
         return AxisAlignedTargetAssigner(
             model_cfg=self.model_cfg, class_names=self.class_names, box_coder=self.box_coder,
             match_height=anchor_target_cfg.MATCH_HEIGHT,
@@ -77,8 +89,8 @@ class AnchorHeadTemplate(nn.Module):
         self.add_module('cls_loss_func', loss_utils.SigmoidFocalClassificationLoss(alpha=0.25, gamma=2.0))
         reg_loss_name = losses_cfg.get('REG_LOSS_TYPE', None) or 'WeightedSmoothL1Loss'
         if reg_loss_name not in ('WeightedSmoothL1Loss', 'WeightedL1Loss'):
-            raise ValueError(f"LOSS_CONFIG.REG_LOSS_TYPE '{reg_loss_name}' is not supported; "
-                             f"expected WeightedSmoothL1Loss or WeightedL1Loss")
+            raise ConfigError(f"LOSS_CONFIG.REG_LOSS_TYPE '{reg_loss_name}' is not supported; "
+                              f"expected WeightedSmoothL1Loss or WeightedL1Loss")
         self.add_module('reg_loss_func',
                         getattr(loss_utils, reg_loss_name)(code_weights=losses_cfg.LOSS_WEIGHTS['code_weights']))
         self.add_module('dir_loss_func', loss_utils.WeightedCrossEntropyLoss())

@@ -11,6 +11,7 @@ import torch.nn as nn
 from torch.nn.init import kaiming_normal_
 
 from pcdet_trail.utils import loss_utils
+from pcdet_trail.utils.errors import ConfigError
 from ..model_utils import centernet_utils, model_nms_utils
 
 
@@ -67,8 +68,8 @@ class CenterHead(nn.Module):
             class_id_mapping_each_head.append(torch.tensor([self.class_names.index(x) for x in names], dtype=torch.long))
         total_classes = sum(len(x) for x in self.class_names_each_head)
         if total_classes != len(self.class_names):
-            raise ValueError(f"DENSE_HEAD.CLASS_NAMES_EACH_HEAD {self.class_names_each_head} must cover "
-                             f"CLASS_NAMES {self.class_names} exactly once")
+            raise ConfigError(f"DENSE_HEAD.CLASS_NAMES_EACH_HEAD {self.class_names_each_head} must cover "
+                              f"CLASS_NAMES {self.class_names} exactly once")
         for i, mapping in enumerate(class_id_mapping_each_head):
             self.register_buffer(f'_class_id_mapping_{i}', mapping, persistent=False)
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Dict, List, Optional, Tuple, Union
+from typing import Any, Callable, Dict, List, NamedTuple, Optional, Tuple, Union
 
 import torch
 import torch.nn as nn
@@ -11,35 +11,13 @@ import torch.nn as nn
 from pcdet_trail.models import backbones_2d, backbones_3d, dense_heads, roi_heads
 from pcdet_trail.models.backbones_2d import map_to_bev
 from pcdet_trail.models.backbones_3d import pfe, vfe
-from pcdet_trail.utils.checkpoint import CheckpointError, load_checkpoint
+from pcdet_trail.utils import checkpoint as checkpoint_io
 from pcdet_trail.utils.registry import lookup
 
 MODULE_TOPOLOGY = [
     "vfe", "backbone_3d", "map_to_bev_module", "pfe",
     "backbone_2d", "dense_head", "point_head", "roi_head",
 ]
-
-
-def find_sparse_conv_weight_keys(model: nn.Module) -> set:
-    """`<prefix>.weight` of every sparse convolution (their layout changed across spconv versions)."""
-    from pcdet_trail.ops.spconv import SparseConvolution
-
-    return {f"{name}.weight" for name, module in model.named_modules() if isinstance(module, SparseConvolution)}
-
-
-def convert_spconv_weight(value: torch.Tensor, target_shape: torch.Size) -> torch.Tensor:
-    """spconv 1.x `[kD,kH,kW,in,out]` or 2.0/2.1 `[kD,kH,kW,out,in]` -> `[out,kD,kH,kW,in]` (OpenPCDet's rule)."""
-    if value.dim() == 5 and value.shape != target_shape:
-        swapped = value.transpose(-1, -2)  # 1.x -> 2.0/2.1 layout
-        if swapped.shape == target_shape:
-            return swapped.contiguous()
-        permuted = value.permute(4, 0, 1, 2, 3)  # 1.x -> >= 2.2 layout
-        if permuted.shape == target_shape:
-            return permuted.contiguous()
-        native = value.permute(3, 0, 1, 2, 4)  # 2.0/2.1 native -> >= 2.2 layout
-        if native.shape == target_shape:
-            return native.contiguous()
-    return value
 
 
 class Detector3DTemplate(nn.Module):
@@ -81,124 +59,46 @@ class Detector3DTemplate(nn.Module):
     def _cfg(self, key: str):
         return self.model_cfg.get(key, None)
 
-    def build_vfe(self, model_info_dict: dict):
-        cfg = self._cfg("VFE")
+    def _num_class_of(self, cfg) -> int:
+        return self.num_class if not cfg.get("CLASS_AGNOSTIC", False) else 1
+
+    def _build_module(self, module_name: str, model_info_dict: dict):
+        """Build `module_name` from its cfg block as `MODULE_BUILDERS` says (None when the block is absent):
+        look the cfg `NAME` up in the registry, construct with the keyword arguments the spec derives from
+        `model_info_dict`, append it to `module_list` and record what it tells the modules after it."""
+        spec = MODULE_BUILDERS[module_name]
+        cfg = self._cfg(spec.cfg_key)
         if cfg is None:
             return None, model_info_dict
-        module = lookup(vfe.__all__, cfg.NAME, "MODEL.VFE")(
-            model_cfg=cfg,
-            num_point_features=model_info_dict["num_rawpoint_features"],
-            point_cloud_range=model_info_dict["point_cloud_range"],
-            voxel_size=model_info_dict["voxel_size"],
-            grid_size=model_info_dict["grid_size"],
-            depth_downsample_factor=model_info_dict["depth_downsample_factor"],
-        )
-        model_info_dict["num_point_features"] = module.get_output_feature_dim()
+        module = lookup(spec.registry.__all__, cfg.NAME, f"MODEL.{spec.cfg_key}")(
+            model_cfg=cfg, **spec.kwargs(self, cfg, model_info_dict))
         model_info_dict["module_list"].append(module)
+        model_info_dict.update(spec.outputs(module))
         return module, model_info_dict
+
+    def build_vfe(self, model_info_dict: dict):
+        return self._build_module("vfe", model_info_dict)
 
     def build_backbone_3d(self, model_info_dict: dict):
-        cfg = self._cfg("BACKBONE_3D")
-        if cfg is None:
-            return None, model_info_dict
-        module = lookup(backbones_3d.__all__, cfg.NAME, "MODEL.BACKBONE_3D")(
-            model_cfg=cfg,
-            input_channels=model_info_dict["num_point_features"],
-            grid_size=model_info_dict["grid_size"],
-            voxel_size=model_info_dict["voxel_size"],
-            point_cloud_range=model_info_dict["point_cloud_range"],
-        )
-        model_info_dict["module_list"].append(module)
-        model_info_dict["num_point_features"] = module.num_point_features
-        model_info_dict["backbone_channels"] = getattr(module, "backbone_channels", None)
-        return module, model_info_dict
+        return self._build_module("backbone_3d", model_info_dict)
 
     def build_map_to_bev_module(self, model_info_dict: dict):
-        cfg = self._cfg("MAP_TO_BEV")
-        if cfg is None:
-            return None, model_info_dict
-        module = lookup(map_to_bev.__all__, cfg.NAME, "MODEL.MAP_TO_BEV")(
-            model_cfg=cfg, grid_size=model_info_dict["grid_size"]
-        )
-        model_info_dict["module_list"].append(module)
-        model_info_dict["num_bev_features"] = module.num_bev_features
-        return module, model_info_dict
+        return self._build_module("map_to_bev_module", model_info_dict)
 
     def build_pfe(self, model_info_dict: dict):
-        cfg = self._cfg("PFE")
-        if cfg is None:
-            return None, model_info_dict
-        module = lookup(pfe.__all__, cfg.NAME, "MODEL.PFE")(
-            model_cfg=cfg,
-            voxel_size=model_info_dict["voxel_size"],
-            point_cloud_range=model_info_dict["point_cloud_range"],
-            num_bev_features=model_info_dict.get("num_bev_features"),
-            num_rawpoint_features=model_info_dict["num_rawpoint_features"],
-        )
-        model_info_dict["module_list"].append(module)
-        model_info_dict["num_point_features"] = module.num_point_features
-        model_info_dict["num_point_features_before_fusion"] = module.num_point_features_before_fusion
-        return module, model_info_dict
+        return self._build_module("pfe", model_info_dict)
 
     def build_backbone_2d(self, model_info_dict: dict):
-        cfg = self._cfg("BACKBONE_2D")
-        if cfg is None:
-            return None, model_info_dict
-        module = lookup(backbones_2d.__all__, cfg.NAME, "MODEL.BACKBONE_2D")(
-            model_cfg=cfg, input_channels=model_info_dict.get("num_bev_features")
-        )
-        model_info_dict["module_list"].append(module)
-        model_info_dict["num_bev_features"] = module.num_bev_features
-        return module, model_info_dict
+        return self._build_module("backbone_2d", model_info_dict)
 
     def build_dense_head(self, model_info_dict: dict):
-        cfg = self._cfg("DENSE_HEAD")
-        if cfg is None:
-            return None, model_info_dict
-        module = lookup(dense_heads.__all__, cfg.NAME, "MODEL.DENSE_HEAD")(
-            model_cfg=cfg,
-            input_channels=model_info_dict.get("num_bev_features", cfg.get("INPUT_FEATURES")),
-            num_class=self.num_class if not cfg.get("CLASS_AGNOSTIC", False) else 1,
-            class_names=self.class_names,
-            grid_size=model_info_dict["grid_size"],
-            point_cloud_range=model_info_dict["point_cloud_range"],
-            predict_boxes_when_training=self.model_cfg.get("ROI_HEAD", False),
-            voxel_size=model_info_dict.get("voxel_size", False),
-        )
-        model_info_dict["module_list"].append(module)
-        return module, model_info_dict
+        return self._build_module("dense_head", model_info_dict)
 
     def build_point_head(self, model_info_dict: dict):
-        cfg = self._cfg("POINT_HEAD")
-        if cfg is None:
-            return None, model_info_dict
-        if cfg.get("USE_POINT_FEATURES_BEFORE_FUSION", False):
-            num_point_features = model_info_dict["num_point_features_before_fusion"]
-        else:
-            num_point_features = model_info_dict["num_point_features"]
-        module = lookup(dense_heads.__all__, cfg.NAME, "MODEL.POINT_HEAD")(
-            model_cfg=cfg,
-            input_channels=num_point_features,
-            num_class=self.num_class if not cfg.get("CLASS_AGNOSTIC", False) else 1,
-            predict_boxes_when_training=self.model_cfg.get("ROI_HEAD", False),
-        )
-        model_info_dict["module_list"].append(module)
-        return module, model_info_dict
+        return self._build_module("point_head", model_info_dict)
 
     def build_roi_head(self, model_info_dict: dict):
-        cfg = self._cfg("ROI_HEAD")
-        if cfg is None:
-            return None, model_info_dict
-        module = lookup(roi_heads.__all__, cfg.NAME, "MODEL.ROI_HEAD")(
-            model_cfg=cfg,
-            input_channels=model_info_dict["num_point_features"],
-            backbone_channels=model_info_dict.get("backbone_channels", None),
-            point_cloud_range=model_info_dict["point_cloud_range"],
-            voxel_size=model_info_dict["voxel_size"],
-            num_class=self.num_class if not cfg.get("CLASS_AGNOSTIC", False) else 1,
-        )
-        model_info_dict["module_list"].append(module)
-        return module, model_info_dict
+        return self._build_module("roi_head", model_info_dict)
 
     # -------------------------------------------------------------------------------------- inference
     def forward(self, batch_dict: dict):
@@ -216,75 +116,72 @@ class Detector3DTemplate(nn.Module):
         return generate_recall_record(box_preds, recall_dict, batch_index, data_dict, thresh_list)
 
     # ---------------------------------------------------------------------------------------- loading
-    def _load_state_dict(self, model_state_disk: Dict[str, torch.Tensor], *, strict: bool = True) -> Tuple[dict, dict]:
-        """Load the keys whose shape matches (spconv 1.x/2.1 layouts converted); return (state, kept)."""
-        state_dict = self.state_dict()
-        spconv_keys = find_sparse_conv_weight_keys(self)
-        update_model_state = {}
-        for key, val in model_state_disk.items():
-            if key in spconv_keys and key in state_dict and state_dict[key].shape != val.shape:
-                val = convert_spconv_weight(val, state_dict[key].shape)
-            if key in state_dict and state_dict[key].shape == val.shape:
-                update_model_state[key] = val
-        if strict:
-            self.load_state_dict(update_model_state)
-        else:
-            state_dict.update(update_model_state)
-            self.load_state_dict(state_dict)
-        return state_dict, update_model_state
-
+    # OpenPCDet's names and log lines; the logic (reading, spconv layouts, transfer rules) is
+    # pcdet_trail.utils.checkpoint's.
     def load_params_from_file(self, filename: Union[str, Path], logger: Optional[logging.Logger] = None,
                               to_cpu: bool = False, pre_trained_path: Optional[Union[str, Path]] = None,
                               allow_numpy_scalars: bool = False) -> None:
         """Non-strict load of `model_state` (or a bare state_dict); logs every model key not updated."""
-        logger = logger or logging.getLogger("pcdet_trail")
-        device = "cpu" if to_cpu or not torch.cuda.is_available() else None
-        logger.info(f"==> Loading parameters from checkpoint {filename} to {'CPU' if device == 'cpu' else 'GPU'}")
-        checkpoint = load_checkpoint(filename, map_location=device, allow_numpy_scalars=allow_numpy_scalars)
-        model_state_disk = model_state_of(checkpoint, filename)
-        if pre_trained_path is not None:
-            pretrained = load_checkpoint(pre_trained_path, map_location=device, allow_numpy_scalars=allow_numpy_scalars)
-            model_state_disk = {**model_state_disk, **model_state_of(pretrained, pre_trained_path)}
-        version = checkpoint.get("version", None) if "model_state" in checkpoint else None
-        if version is not None:
-            logger.info(f"==> Checkpoint trained from version: {version}")
-        state_dict, update_model_state = self._load_state_dict(model_state_disk, strict=False)
-        for key in state_dict:
-            if key not in update_model_state:
-                logger.info(f"Not updated weight {key}: {tuple(state_dict[key].shape)}")
-        logger.info(f"==> Done (loaded {len(update_model_state)}/{len(state_dict)})")
+        checkpoint_io.load_params_from_file(self, filename, logger=logger, to_cpu=to_cpu,
+                                            pre_trained_path=pre_trained_path,
+                                            allow_numpy_scalars=allow_numpy_scalars)
 
     def load_params_with_optimizer(self, filename: Union[str, Path], to_cpu: bool = False, optimizer=None,
                                    logger: Optional[logging.Logger] = None,
                                    allow_numpy_scalars: bool = False) -> Tuple[int, int]:
         """Strict load of model and optimizer (resume); returns `(it, epoch)`."""
-        logger = logger or logging.getLogger("pcdet_trail")
-        device = "cpu" if to_cpu or not torch.cuda.is_available() else None
-        logger.info(f"==> Loading parameters from checkpoint {filename} to {'CPU' if device == 'cpu' else 'GPU'}")
-        checkpoint = load_checkpoint(filename, map_location=device, allow_numpy_scalars=allow_numpy_scalars)
-        epoch = checkpoint.get("epoch", -1)
-        it = checkpoint.get("it", 0.0)
-        try:
-            self._load_state_dict(model_state_of(checkpoint, filename), strict=True)
-        except RuntimeError as err:
-            first = str(err).splitlines()[0]
-            raise CheckpointError(f"checkpoint {filename} does not match the model built from the cfg: {first}") from None
-        if optimizer is not None and checkpoint.get("optimizer_state") is not None:
-            logger.info(f"==> Loading optimizer parameters from checkpoint {filename} "
-                        f"to {'CPU' if device == 'cpu' else 'GPU'}")
-            optimizer.load_state_dict(checkpoint["optimizer_state"])
-        if "version" in checkpoint:
-            logger.info(f"==> Checkpoint trained from version: {checkpoint['version']}")
-        logger.info("==> Done")
-        return it, epoch
+        return checkpoint_io.load_params_with_optimizer(self, filename, to_cpu=to_cpu, optimizer=optimizer,
+                                                        logger=logger, allow_numpy_scalars=allow_numpy_scalars)
 
 
-def model_state_of(checkpoint: dict, filename: Union[str, Path]) -> Dict[str, torch.Tensor]:
-    """`checkpoint['model_state']`, or the dict itself when it is a bare state_dict of tensors."""
-    if "model_state" in checkpoint:
-        return checkpoint["model_state"]
-    if checkpoint and all(isinstance(v, torch.Tensor) for v in checkpoint.values()):
-        return checkpoint
-    raise CheckpointError(
-        f"checkpoint {filename} has no 'model_state' and is not a bare state_dict (keys: {', '.join(list(checkpoint)[:8])})"
-    )
+class ModuleSpec(NamedTuple):
+    """How `Detector3DTemplate` builds one module of `MODULE_TOPOLOGY` (OpenPCDet's `build_<module>` methods
+    of `pcdet/models/detectors/detector3d_template.py`, keyword for keyword; see docs/batch_dict.md)."""
+    cfg_key: str  # the MODEL block, e.g. "VFE"
+    registry: Any  # the package whose `__all__` maps the block's NAME to a class
+    kwargs: Callable[[Any, Any, dict], dict]  # (detector, cfg block, model_info_dict) -> constructor keywords
+    outputs: Callable[[nn.Module], dict]  # module -> model_info_dict entries it sets
+
+
+def _point_head_input(cfg, info: dict) -> int:
+    key = "num_point_features_before_fusion" if cfg.get("USE_POINT_FEATURES_BEFORE_FUSION", False) else \
+        "num_point_features"
+    return info[key]
+
+
+MODULE_BUILDERS: Dict[str, ModuleSpec] = {
+    "vfe": ModuleSpec("VFE", vfe, lambda det, cfg, info: dict(
+        num_point_features=info["num_rawpoint_features"], point_cloud_range=info["point_cloud_range"],
+        voxel_size=info["voxel_size"], grid_size=info["grid_size"],
+        depth_downsample_factor=info["depth_downsample_factor"]),
+        lambda m: {"num_point_features": m.get_output_feature_dim()}),
+    "backbone_3d": ModuleSpec("BACKBONE_3D", backbones_3d, lambda det, cfg, info: dict(
+        input_channels=info["num_point_features"], grid_size=info["grid_size"], voxel_size=info["voxel_size"],
+        point_cloud_range=info["point_cloud_range"]),
+        lambda m: {"num_point_features": m.num_point_features,
+                   "backbone_channels": getattr(m, "backbone_channels", None)}),
+    "map_to_bev_module": ModuleSpec("MAP_TO_BEV", map_to_bev, lambda det, cfg, info: dict(
+        grid_size=info["grid_size"]),
+        lambda m: {"num_bev_features": m.num_bev_features}),
+    "pfe": ModuleSpec("PFE", pfe, lambda det, cfg, info: dict(
+        voxel_size=info["voxel_size"], point_cloud_range=info["point_cloud_range"],
+        num_bev_features=info.get("num_bev_features"), num_rawpoint_features=info["num_rawpoint_features"]),
+        lambda m: {"num_point_features": m.num_point_features,
+                   "num_point_features_before_fusion": m.num_point_features_before_fusion}),
+    "backbone_2d": ModuleSpec("BACKBONE_2D", backbones_2d, lambda det, cfg, info: dict(
+        input_channels=info.get("num_bev_features")),
+        lambda m: {"num_bev_features": m.num_bev_features}),
+    "dense_head": ModuleSpec("DENSE_HEAD", dense_heads, lambda det, cfg, info: dict(
+        input_channels=info.get("num_bev_features", cfg.get("INPUT_FEATURES")), num_class=det._num_class_of(cfg),
+        class_names=det.class_names, grid_size=info["grid_size"], point_cloud_range=info["point_cloud_range"],
+        predict_boxes_when_training=det.model_cfg.get("ROI_HEAD", False), voxel_size=info.get("voxel_size", False)),
+        lambda m: {}),
+    "point_head": ModuleSpec("POINT_HEAD", dense_heads, lambda det, cfg, info: dict(
+        input_channels=_point_head_input(cfg, info), num_class=det._num_class_of(cfg),
+        predict_boxes_when_training=det.model_cfg.get("ROI_HEAD", False)),
+        lambda m: {}),
+    "roi_head": ModuleSpec("ROI_HEAD", roi_heads, lambda det, cfg, info: dict(
+        input_channels=info["num_point_features"], backbone_channels=info.get("backbone_channels", None),
+        point_cloud_range=info["point_cloud_range"], voxel_size=info["voxel_size"], num_class=det._num_class_of(cfg)),
+        lambda m: {}),
+}

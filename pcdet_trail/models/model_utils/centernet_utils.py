@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 
 from pcdet_trail.utils.loss_utils import _gather_feat, _transpose_and_gather_feat
+from pcdet_trail.utils.errors import ConfigError
 
 __all__ = [
     'gaussian_radius', 'gaussian2D', 'draw_gaussian_to_heatmap', 'draw_gaussians_to_heatmap', '_nms', '_topk',
@@ -133,10 +134,10 @@ def decode_bbox_from_heatmap(heatmap: torch.Tensor, rot_cos: torch.Tensor, rot_s
     {'pred_boxes': (N, 7 or 9), 'pred_scores': (N,), 'pred_labels': (N,) 0-based in the head}.
     """
     if circle_nms:
-        raise ValueError("NMS_TYPE 'circle_nms' is not supported by CenterHead (OpenPCDet leaves it unchecked); "
-                         "use nms_gpu or class_specific_nms")
+        raise ConfigError("NMS_TYPE 'circle_nms' is not supported by CenterHead (OpenPCDet leaves it unchecked); "
+                          "use nms_gpu or class_specific_nms")
     if post_center_limit_range is None:
-        raise ValueError("decode_bbox_from_heatmap needs post_center_limit_range (POST_CENTER_LIMIT_RANGE)")
+        raise ConfigError("decode_bbox_from_heatmap needs post_center_limit_range (POST_CENTER_LIMIT_RANGE)")
     batch_size = heatmap.size(0)
     K = min(K, heatmap.shape[2] * heatmap.shape[3])
 

@@ -10,13 +10,14 @@ from typing import Optional, Tuple, Union
 import torch
 
 from pcdet_trail.ops.iou3d_nms import iou3d_nms_utils
+from pcdet_trail.utils.errors import ConfigError
 
 
 def _nms_function(nms_type: str):
     nms_fn = getattr(iou3d_nms_utils, nms_type, None)
     if nms_fn is None or not callable(nms_fn):
-        raise ValueError(f"NMS_CONFIG.NMS_TYPE '{nms_type}' is not an NMS of pcdet_trail.ops.iou3d_nms."
-                         f"iou3d_nms_utils (use nms_gpu or nms_normal_gpu)")
+        raise ConfigError(f"NMS_CONFIG.NMS_TYPE '{nms_type}' is not an NMS of pcdet_trail.ops.iou3d_nms."
+                          f"iou3d_nms_utils (use nms_gpu or nms_normal_gpu)")
     return nms_fn
 
 

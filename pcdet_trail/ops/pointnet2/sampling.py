@@ -3,14 +3,16 @@
 OpenPCDet's kernel: start at index 0; keep, per point, the float32 min squared distance to the picked
 set (initialised to 1e10); each step picks the point with the largest such distance (the first one on
 ties). With fewer points than `npoint` the remaining picks repeat index 0, as the kernel does.
-CPU tensors run a numba loop; other devices run the same loop in torch, batched over frames, with
+CPU tensors run a numba loop; other devices (and CPUs without numba, see `ops._numba`) run the same
+loop in torch, batched over frames, with
 the coordinates stored as separate x/y/z rows (small in-place ops, no (N, 3) temporaries).
 """
 from __future__ import annotations
 
-import numba
 import numpy as np
 import torch
+
+from .._numba import njit, use_kernels
 
 _INIT_DIST = 1e10
 
@@ -18,7 +20,7 @@ _INIT_DIST = 1e10
 _LANES = 16  # independent running maxima, so that the distance update loop vectorises
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _update_min_d2(xs: np.ndarray, ys: np.ndarray, zs: np.ndarray, min_d2: np.ndarray,
                    x0: np.float32, y0: np.float32, z0: np.float32) -> np.float32:
     """min_d2 = min(min_d2, |p - p0|^2) in float32, in place; returns the new maximum of min_d2."""
@@ -45,7 +47,7 @@ def _update_min_d2(xs: np.ndarray, ys: np.ndarray, zs: np.ndarray, min_d2: np.nd
     return best
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _fps_numba(xyz: np.ndarray, npoint: int) -> np.ndarray:
     """FPS of one frame xyz (N, 3) float32 -> (npoint,) int32 indices."""
     num_points = xyz.shape[0]
@@ -64,7 +66,9 @@ def _fps_numba(xyz: np.ndarray, npoint: int) -> np.ndarray:
 
 
 def fps_frame_cpu(xyz: torch.Tensor, npoint: int) -> torch.Tensor:
-    """FPS of one CPU frame xyz (N, 3) -> (npoint,) int32."""
+    """FPS of one CPU frame xyz (N, 3) -> (npoint,) int32 (the torch loop when numba is missing)."""
+    if not use_kernels(xyz.device):
+        return fps_torch(xyz[None], int(npoint))[0]
     points = np.ascontiguousarray(xyz.detach().numpy(), dtype=np.float32)
     return torch.from_numpy(_fps_numba(points, int(npoint)))
 
@@ -104,7 +108,7 @@ def furthest_point_sample_batch(xyz: torch.Tensor, npoint: int) -> torch.Tensor:
     """FPS of frames xyz (B, N, 3) -> (B, npoint) int32 on xyz's device."""
     check_fps_input(xyz, npoint)
     npoint = int(npoint)
-    if xyz.device.type != "cpu":
+    if not use_kernels(xyz.device):
         return fps_torch(xyz, npoint)
     if xyz.shape[0] == 0:
         return torch.zeros((0, npoint), dtype=torch.int32)

@@ -8,26 +8,27 @@ from __future__ import annotations
 import math
 from typing import List, Sequence, Tuple
 
-import numba
 import numpy as np
 import torch
+
+from .._numba import njit
 
 _EMPTY = np.int64(-1)
 _FIB = np.uint64(11400714819323198485)  # 2**64 / golden ratio, Fibonacci hashing
 _MAX_FILTER_CELLS = 1 << 24  # occupancy filters up to 16 MB, else every lookup goes to the table
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _new_table(bits):
     return np.full(1 << bits, _EMPTY, dtype=np.int64), np.empty(1 << bits, dtype=np.int64)
 
 
-@numba.njit(cache=True, inline="always")
+@njit(cache=True, inline="always")
 def _slot(key, bits):
     return np.int64((np.uint64(key) * _FIB) >> np.uint64(64 - bits))
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _find_slot(table_keys, bits, key):
     """Slot holding `key`, or the empty slot where it would go (linear probing)."""
     mask = (1 << bits) - 1
@@ -37,7 +38,7 @@ def _find_slot(table_keys, bits, key):
     return slot
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _grow(table_keys, table_vals, bits):
     """The same entries in a table twice as large."""
     new_keys, new_vals = _new_table(bits + 1)
@@ -49,7 +50,7 @@ def _grow(table_keys, table_vals, bits):
     return new_keys, new_vals
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _bits_for(num_keys):
     bits = 4
     while (1 << bits) < 2 * num_keys:
@@ -57,7 +58,7 @@ def _bits_for(num_keys):
     return bits
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _subm_kernel(coords, shape, deltas, use_filters):
     """coords (N, 4) int32, shape (3,), deltas (h, 3) -> in rows (P,), out rows (P,), counts (h,).
 
@@ -109,7 +110,7 @@ def _subm_kernel(coords, shape, deltas, use_filters):
     return in_rows[:c], out_rows[:c], counts
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _axis_outputs(coords, axis, in_size, size, out_size, stride, padding, dilation):
     """(k, N): output coordinate along `axis` reached from each input through kernel tap k, or -1.
 
@@ -129,7 +130,7 @@ def _axis_outputs(coords, axis, in_size, size, out_size, stride, padding, dilati
     return q
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _conv_offset_pairs(coords, qz, qy, qx, out_shape, table_keys, table_vals, bits, out_coords, num_out,
                        in_rows, out_rows, c, first):
     """Pairs of one kernel offset from input row `first` on (qz/qy/qx: (N,) output coordinates or -1).
@@ -161,7 +162,7 @@ def _conv_offset_pairs(coords, qz, qy, qx, out_shape, table_keys, table_vals, bi
     return num_out, c, coords.shape[0]
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _conv_kernel(coords, in_shape, out_shape, ksize, stride, padding, dilation, max_out_per_site):
     """Pairs (P,) in discovery order (offset-major, then input rows), counts (K,), output sites (M, 4)."""
     n = coords.shape[0]
@@ -227,7 +228,7 @@ def conv_pairs(indices: torch.Tensor, spatial_shape: Sequence[int], out_shape: S
 _FASTMATH = {"contract"}
 
 
-@numba.njit(cache=True, fastmath=_FASTMATH)
+@njit(cache=True, fastmath=_FASTMATH)
 def gather_gemm_scatter(x, w, src, dst, ptr, out):
     """out[dst[p]] += x[src[p]] @ w[k] for the pairs p of every offset k; x (N, Ci), w (K, Ci, Co).
 
@@ -270,7 +271,7 @@ def gather_gemm_scatter(x, w, src, dst, ptr, out):
             p += 1
 
 
-@numba.njit(cache=True, fastmath=_FASTMATH)
+@njit(cache=True, fastmath=_FASTMATH)
 def weight_grad(x, g, src, dst, ptr, gw):
     """gw[k] += x[src[p]]^T g[dst[p]] over the pairs of every offset k; gw (K, Ci, Co).
 
@@ -300,7 +301,7 @@ def weight_grad(x, g, src, dst, ptr, gw):
             p += 1
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def gather_rows(x, rows, start, end, buf):
     """buf[j] = x[rows[start + j]] for j < end - start."""
     for p in range(start, end):
@@ -310,7 +311,7 @@ def gather_rows(x, rows, start, end, buf):
             buf_row[c] = x_row[c]
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def scatter_add_rows(y, rows, start, end, out):
     """out[rows[start + j]] += y[j] for j < end - start, in order."""
     for p in range(start, end):

@@ -5,8 +5,9 @@ Two paths with the same maths:
   gather-GEMM-scatter micro-kernel (serial: no OpenMP region to stall on a busy core); for large ones
   numba gathers rows per offset, torch.mm multiplies them and numba scatter-adds them in pair order.
   Either way the summation order is fixed, so results are bit-identical from run to run.
-* any other device (and `backend="torch"`): plain torch ops, autograd for free; on CUDA `index_add_`
-  uses float atomics, so results match to rounding but their summation order is not fixed.
+* any other device (and `backend="torch"`, or a CPU without numba, see `ops._numba`): plain torch ops,
+  autograd for free; on CUDA `index_add_` uses float atomics, so results match to rounding but their
+  summation order is not fixed.
 """
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from typing import Optional
 import numpy as np
 import torch
 
+from .. import _numba
 from .rulebook import IndiceData
 
 
@@ -157,6 +159,10 @@ def sparse_conv_features(features: torch.Tensor, weight: torch.Tensor, book: Ind
     if backend == "numba" and not numba_ok:
         raise ValueError(f"the numba sparse conv runs on CPU float32/float64, got {features.dtype} on "
                          f"{features.device}")
+    if backend == "numba":
+        _numba.require("sparse conv")
+    elif backend is None and numba_ok:
+        numba_ok = _numba.use_kernels(features.device)
     if backend == "torch" or (backend is None and not numba_ok):
         return _torch_path(features, weight, book, inverse, num_out)
     src, dst = (book.out_rows, book.in_rows) if inverse else (book.in_rows, book.out_rows)

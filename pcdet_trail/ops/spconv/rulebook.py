@@ -9,8 +9,8 @@ Conventions (spconv's, so output sites and their order match spconv 2.3.8 on the
 * within one offset, pairs are sorted by input row (SparseConv3d) or output row (SubM, offsets before the
   centre; the mirrored offset holds the same pairs swapped). The SubM centre is the identity, stored as None.
 
-The CPU builds the pairs with numba hash tables (`_cpu_kernels`); any other device uses the torch path
-below, which gives the same pairs in the same order.
+The CPU builds the pairs with numba hash tables (`_cpu_kernels`); any other device, and the CPU without
+numba (`ops._numba`), uses the torch path below, which gives the same pairs in the same order.
 """
 from __future__ import annotations
 
@@ -19,6 +19,8 @@ from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
+
+from .. import _numba
 
 Pair = Optional[Tuple[torch.Tensor, torch.Tensor]]  # (in_rows, out_rows) int64, None = identity
 
@@ -156,7 +158,10 @@ def _use_numba(device: torch.device, backend: Optional[str]) -> bool:
         raise ValueError(f"rule book backend must be None, 'torch' or 'numba', got {backend!r}")
     if backend == "numba" and device.type != "cpu":
         raise ValueError(f"the numba rule book runs on the CPU only, indices are on {device}")
-    return backend == "numba" or (backend is None and device.type == "cpu")
+    if backend == "numba":
+        _numba.require("rule book")
+        return True
+    return backend is None and _numba.use_kernels(device)
 
 
 def _check_sites(indices: torch.Tensor, spatial_shape: Sequence[int]) -> None:

@@ -18,7 +18,8 @@ Semantics kept from the devkit (they decide the numbers):
   positives in the bbox metric; AOS similarity (1 + cos(delta alpha)) / 2 on the bbox matches.
 
 Inside, every frame's detections x ground truth overlaps are kept in one flat array (detection-major per
-frame) and two numba loops run the devkit's per-frame matching over all frames at once. A frame's
+frame) and two numba loops (plain Python when numba is missing, see `pcdet_trail.ops._numba`) run the
+devkit's per-frame matching over all frames at once. A frame's
 statistics only change when a score threshold adds one of its relevant detections, so the PR pass
 recomputes a frame only then. Rotated BEV intersections use `iou3d_nms_utils.boxes_bev_intersection` in
 float64 (the reference kernel computes them in float32 on the GPU).
@@ -28,11 +29,12 @@ from __future__ import annotations
 import io
 from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
 
-import numba
 import numpy as np
 
+from pcdet_trail.ops._numba import njit
 from pcdet_trail.ops.iou3d_nms.iou3d_nms_utils import boxes_bev_intersection
 
+from pcdet_trail.utils.errors import ConfigError, DatasetError
 from .rotate_iou import camera_bev_to_rectangles
 
 CLASS_NAMES = ["car", "pedestrian", "cyclist", "van", "person_sitting", "truck"]
@@ -56,10 +58,10 @@ def _check_annos(annos: Sequence[dict], arg_name: str, keys: Sequence[str]) -> N
     """One-line ValueError unless every frame dict has `keys` with consistent row counts."""
     for idx, anno in enumerate(annos):
         if not isinstance(anno, dict):
-            raise ValueError(f"{arg_name}[{idx}]: expected a dict of KITTI anno arrays, got {type(anno).__name__}")
+            raise DatasetError(f"{arg_name}[{idx}]: expected a dict of KITTI anno arrays, got {type(anno).__name__}")
         missing = [k for k in keys if k not in anno]
         if missing:
-            raise ValueError(f"{arg_name}[{idx}] is missing key(s) {missing}; expected fields {list(keys)}")
+            raise DatasetError(f"{arg_name}[{idx}] is missing key(s) {missing}; expected fields {list(keys)}")
         num = len(anno["name"])
         for key in keys:
             arr = np.asarray(anno[key])
@@ -67,8 +69,8 @@ def _check_annos(annos: Sequence[dict], arg_name: str, keys: Sequence[str]) -> N
             width = _KEY_WIDTH.get(key)
             if rows != num or (width is not None and num > 0 and (arr.ndim != 2 or arr.shape[1] != width)):
                 want = f"({num}, {width})" if width else f"({num},)"
-                raise ValueError(f"{arg_name}[{idx}]['{key}']: expected shape {want} to match 'name', "
-                                 f"got {arr.shape}")
+                raise DatasetError(f"{arg_name}[{idx}]['{key}']: expected shape {want} to match 'name', "
+                                   f"got {arr.shape}")
 
 
 def _stack(annos: Sequence[dict], key: str) -> np.ndarray:
@@ -248,7 +250,7 @@ def clean_frames(gt: FlatAnnos, dt: FlatAnnos, current_class: int, difficulty: i
 # ----------------------------------------------------------------------------------------------------
 # numba kernels: the devkit's per-frame matching, run over all frames
 # ----------------------------------------------------------------------------------------------------
-@numba.njit(cache=True)
+@njit(cache=True)
 def _frame_statistics(overlaps, ignored_gt, ignored_det, dt_scores, gt_alphas, dt_alphas, dc_overlaps,
                       metric, min_overlap, thresh, compute_fp, compute_aos, tp_scores):
     """One frame of the devkit's `compute_statistics_jit`; returns (tp, fp, fn, similarity, num_tp_scores).
@@ -319,7 +321,7 @@ def _frame_statistics(overlaps, ignored_gt, ignored_det, dt_scores, gt_alphas, d
     return tp, fp, fn, similarity, num_scores
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _collect_tp_scores(overlaps, pair_off, gt_off, dt_off, ignored_gt, ignored_det, dt_scores, min_overlap):
     """Threshold pass: the scores of all TPs (highest-score matching, no threshold), all frames."""
     out = np.empty(ignored_gt.shape[0], dtype=np.float64)
@@ -335,7 +337,7 @@ def _collect_tp_scores(overlaps, pair_off, gt_off, dt_off, ignored_gt, ignored_d
     return out[:count]
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _accumulate_pr(overlaps, pair_off, dc_overlaps, dc_off, gt_off, dt_off, ignored_gt, ignored_det, dt_scores,
                    gt_alphas, dt_alphas, metric, min_overlap, thresholds, compute_aos):
     """PR pass: (T, 4) sums of [tp, fp, fn, similarity] over frames at each score threshold."""
@@ -366,7 +368,7 @@ def _accumulate_pr(overlaps, pair_off, dc_overlaps, dc_off, gt_off, dt_off, igno
     return pr
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def _thresholds_from_sorted(scores_desc, num_gt, num_sample_pts):
     current_recall = 0.0
     out = np.empty(scores_desc.shape[0], dtype=np.float64)
@@ -402,7 +404,8 @@ def eval_class(gt_annos: Sequence[dict], dt_annos: Sequence[dict], current_class
     min_overlaps: (num_minoverlap, 3 metrics, num_class); metric 0 bbox, 1 bev, 2 3d.
     """
     if len(gt_annos) != len(dt_annos):
-        raise ValueError(f"gt_annos and dt_annos need one dict per frame each, got {len(gt_annos)} and {len(dt_annos)}")
+        raise DatasetError(f"gt_annos and dt_annos need one dict per frame each, "
+                           f"got {len(gt_annos)} and {len(dt_annos)}")
     gt, dt = flatten_annos(gt_annos, is_gt=True), flatten_annos(dt_annos, is_gt=False)
     return _eval_flat(gt, dt, current_classes, difficultys, metric, min_overlaps, compute_aos)
 
@@ -471,7 +474,8 @@ def do_eval(gt_annos: Sequence[dict], dt_annos: Sequence[dict], current_classes:
     the aos entries are None unless compute_aos. PR_detail_dict, if given, receives the precision curves.
     """
     if len(gt_annos) != len(dt_annos):
-        raise ValueError(f"gt_annos and dt_annos need one dict per frame each, got {len(gt_annos)} and {len(dt_annos)}")
+        raise DatasetError(f"gt_annos and dt_annos need one dict per frame each, "
+                           f"got {len(gt_annos)} and {len(dt_annos)}")
     gt, dt = flatten_annos(gt_annos, is_gt=True), flatten_annos(dt_annos, is_gt=False)
     difficultys = [0, 1, 2]
     results = {}
@@ -510,8 +514,8 @@ def _class_indices(current_classes: Union[str, int, Sequence[Union[str, int]]]) 
     for cls in current_classes:
         idx = name_to_class.get(cls) if isinstance(cls, str) else cls
         if idx not in CLASS_TO_NAME:
-            raise ValueError(f"current_classes: unknown KITTI class {cls!r}; expected one of "
-                             f"{list(CLASS_TO_NAME.values())} or their indices 0..5")
+            raise ConfigError(f"current_classes: unknown KITTI class {cls!r}; expected one of "
+                              f"{list(CLASS_TO_NAME.values())} or their indices 0..5")
         indices.append(int(idx))
     return indices
 
@@ -554,7 +558,8 @@ def get_official_eval_result(gt_annos: Sequence[dict], dt_annos: Sequence[dict],
     _check_annos(gt_annos, "gt_annos", GT_KEYS)
     _check_annos(dt_annos, "dt_annos", DT_KEYS)
     if len(gt_annos) != len(dt_annos):
-        raise ValueError(f"gt_annos and dt_annos need one dict per frame each, got {len(gt_annos)} and {len(dt_annos)}")
+        raise DatasetError(f"gt_annos and dt_annos need one dict per frame each, "
+                           f"got {len(gt_annos)} and {len(dt_annos)}")
     classes = _class_indices(current_classes)
     min_overlaps = official_min_overlaps()[:, :, classes]
     compute_aos = _aos_available(dt_annos)

@@ -4,6 +4,7 @@ from __future__ import annotations
 from typing import List, Sequence, Tuple
 
 import torch
+from pcdet_trail.utils.errors import ConfigError
 
 _REQUIRED_KEYS = ("anchor_sizes", "anchor_rotations", "anchor_bottom_heights")
 
@@ -26,7 +27,7 @@ class AnchorGenerator(object):
         for i, config in enumerate(anchor_generator_config):
             missing = [k for k in _REQUIRED_KEYS if k not in config]
             if missing:
-                raise ValueError(f"ANCHOR_GENERATOR_CONFIG[{i}] lacks {missing}")
+                raise ConfigError(f"ANCHOR_GENERATOR_CONFIG[{i}] lacks {missing}")
         self.anchor_generator_cfg = anchor_generator_config
         self.anchor_range = [float(v) for v in anchor_range]
         self.anchor_sizes = [config['anchor_sizes'] for config in anchor_generator_config]
@@ -39,8 +40,8 @@ class AnchorGenerator(object):
         """grid_sizes: one [nx, ny] per anchor set -> anchors (nz, ny, nx, n_size, n_rot, 7) per set,
         and the number of anchors per BEV location per set. z is the box centre (bottom + dz / 2)."""
         if len(grid_sizes) != self.num_of_anchor_sets:
-            raise ValueError(f"AnchorGenerator: {len(grid_sizes)} feature-map sizes for "
-                             f"{self.num_of_anchor_sets} anchor sets")
+            raise ConfigError(f"AnchorGenerator: {len(grid_sizes)} feature-map sizes for "
+                              f"{self.num_of_anchor_sets} anchor sets")
         all_anchors, num_anchors_per_location = [], []
         for grid_size, sizes, rotations, heights, align_center in zip(
                 grid_sizes, self.anchor_sizes, self.anchor_rotations, self.anchor_heights, self.align_center):

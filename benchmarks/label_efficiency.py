@@ -1,0 +1,440 @@
+"""The paper's label-efficiency protocol on the simulator (scripts/benchmark_label_efficiency.sh runs this).
+
+Pre-train on a Waymo-format simulated set (no labels), fine-tune on a KITTI-format simulated set with 20 / 50 /
+100 % of the labels (`DATA_CONFIG.LABEL_RATIO`), three ways — from scratch, ProposalContrast-style pre-training
+(`MODEL.TRAIL.DESCRIPTOR.ENABLED False`: backbone features only) and TraIL-Det — over several seeds, and report
+the mean +- std of the moderate mAP (3D AP at R40 over Car / Pedestrian / Cyclist, KITTI evaluator). At 20 %
+it also runs the paper's Table 3 axes: k = 5 / 7 / 10 (`DESCRIPTOR.K`), multi-head attention off
+(`MAE.NUM_HEADS 1`) and R-TraIL (`DESCRIPTOR.RING_RESTRICTED True`).
+
+Detectors: SECOND (cfgs/kitti_models/second_tiny.yaml, pre-trained with cfgs/trail_models/second_tiny_kitti.yaml
+on the Waymo-format set; the default, sized for a night on 2 cores) and, with `--detectors second pointrcnn`,
+PointRCNN (cfgs/kitti_models/pointrcnn.yaml + cfgs/trail_models/pointrcnn_kitti.yaml, when those cfgs and the
+detector exist; about 15x SECOND-tiny's cost per iteration on a CPU, so about two days more at the same sizes).
+The run list and a time estimate are printed first (`--dry_run` stops there).
+
+Seeds: fine-tuning seed s seeds python / numpy / torch before `scripts/train.py` (initialisation, data order,
+augmentation) and picks the labelled subset (`LABEL_RATIO_SEED s`); each pre-training variant is run once
+(seed 0), so the spread covers fine-tuning only.
+
+Resumable: every run writes into its own folder and a finished run is recognised by its result file
+(`ckpt/checkpoint_epoch_<E>.pth` for pre-training, `eval/.../result.txt` for fine-tuning) and skipped; a run
+killed half-way resumes from its newest checkpoint (scripts/train.py's auto-resume).
+
+    python benchmarks/label_efficiency.py --out output/label_efficiency            # the full run (a night)
+    python benchmarks/label_efficiency.py --out /tmp/le --smoke                     # tiny sizes, minutes
+    python benchmarks/label_efficiency.py --dry_run                                 # list the runs only
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+CLASSES = ("Car", "Pedestrian", "Cyclist")
+
+# detector -> (fine-tuning cfg, TrailPretrain cfg of the same backbone, detector module that must exist)
+DETECTORS = {
+    "second": ("cfgs/kitti_models/second_tiny.yaml", "cfgs/trail_models/second_tiny_kitti.yaml",
+               "pcdet_trail/models/detectors/second_net.py"),
+    "pointrcnn": ("cfgs/kitti_models/pointrcnn.yaml", "cfgs/trail_models/pointrcnn_kitti.yaml",
+                  "pcdet_trail/models/detectors/pointrcnn.py"),
+}
+# pre-training variant -> --set overrides of MODEL.TRAIL (None: fine-tune from scratch)
+VARIANTS: Dict[str, Optional[List[str]]] = {
+    "scratch": None,
+    "proposalcontrast": ["MODEL.TRAIL.DESCRIPTOR.ENABLED", "False"],
+    "trail": [],
+    "trail_k5": ["MODEL.TRAIL.DESCRIPTOR.K", "5"],
+    "trail_k10": ["MODEL.TRAIL.DESCRIPTOR.K", "10"],
+    "trail_single_head": ["MODEL.TRAIL.MAE.NUM_HEADS", "1"],
+    "trail_r_trail": ["MODEL.TRAIL.DESCRIPTOR.RING_RESTRICTED", "True"],
+}
+# Rough seconds per training iteration (batch 2) on 2 idle cores, for the time estimate printed before a run:
+# SECOND-tiny ~1 s (README); PointRCNN measured 15x SECOND-tiny's CPU time per iteration (36 vs 2.4 s, 1 thread).
+SEC_PER_ITER = {"second": 1.0, "pointrcnn": 15.0}
+MAIN_VARIANTS = ("scratch", "proposalcontrast", "trail")
+ABLATION_VARIANTS = ("trail_k5", "trail", "trail_k10", "trail_single_head", "trail_r_trail")
+LABELS = {"scratch": "Scratch", "proposalcontrast": "ProposalContrast-style (TraIL off)", "trail": "TraIL-Det (k=7)",
+          "trail_k5": "TraIL-Det k=5", "trail_k10": "TraIL-Det k=10", "trail_single_head": "TraIL-Det, 1 head",
+          "trail_r_trail": "TraIL-Det, R-TraIL"}
+
+
+@dataclass
+class Sizes:
+    waymo_frames: int
+    frames_per_sequence: int
+    kitti_frames: int
+    pretrain_epochs: int
+    finetune_epochs: int
+    batch: int
+
+
+# A night on 2 idle cores for SECOND (estimate from ~1 s per fine-tuning iteration at batch 2): per seed and
+# method 20 / 50 / 100 % = 120 / 300 / 600 iterations (~17 min), x 9, + 12 ablation runs at 20 %, + 6
+# pre-trainings of 250 iterations.
+FULL = Sizes(waymo_frames=100, frames_per_sequence=20, kitti_frames=80, pretrain_epochs=5, finetune_epochs=30,
+             batch=2)
+SMOKE = Sizes(waymo_frames=4, frames_per_sequence=2, kitti_frames=8, pretrain_epochs=1, finetune_epochs=1, batch=2)
+
+
+def _cmd_text(cmd: Sequence) -> str:
+    return " ".join(shlex.quote(str(c)) for c in cmd)
+
+
+def _run(cmd: Sequence, log_file: Path) -> None:
+    """Run `cmd` in the repo root, output appended to `log_file`; raise with its tail on failure."""
+    log_file.parent.mkdir(parents=True, exist_ok=True)
+    print(f"$ {_cmd_text(cmd)}   (log: {log_file})", flush=True)
+    with open(log_file, "a") as log:
+        log.write(f"\n$ {_cmd_text(cmd)}\n")
+        log.flush()
+        proc = subprocess.run([str(c) for c in cmd], cwd=str(REPO), stdout=log, stderr=subprocess.STDOUT)
+    if proc.returncode != 0:
+        tail = log_file.read_text(errors="replace").splitlines()[-15:]
+        raise SystemExit(f"label_efficiency: error: command failed (exit {proc.returncode}): {_cmd_text(cmd)}\n"
+                         + "\n".join(tail))
+
+
+def seeded_train(seed: int, train_args: List[str]) -> int:
+    """`scripts/train.py train_args` after seeding python, numpy and torch with `seed`."""
+    import runpy
+
+    from pcdet_trail.engine import cli
+    from pcdet_trail.utils.common_utils import set_random_seed
+
+    set_random_seed(seed)
+    namespace = runpy.run_path(str(REPO / "scripts" / "train.py"), run_name="label_efficiency")
+    return cli.run_guarded(lambda: namespace["main"](train_args), "train.py")
+
+
+class Benchmark:
+    def __init__(self, args: argparse.Namespace):
+        self.args = args
+        self.sizes = SMOKE if args.smoke else FULL
+        if args.finetune_epochs:
+            self.sizes.finetune_epochs = args.finetune_epochs
+        if args.pretrain_epochs:
+            self.sizes.pretrain_epochs = args.pretrain_epochs
+        self.out = Path(args.out).resolve()
+        self.waymo = self.out / "data" / "sim_waymo"
+        self.kitti = self.out / "data" / "sim_kitti"
+        self.py = sys.executable
+
+    # -- what runs
+    def detectors(self) -> List[str]:
+        found = [d for d in self.args.detectors if all((REPO / p).is_file() for p in DETECTORS[d])]
+        for d in set(self.args.detectors) - set(found):
+            print(f"[label_efficiency] {d}: skipped ({', '.join(p for p in DETECTORS[d] if not (REPO / p).is_file())}"
+                  f" missing)", flush=True)
+        return found
+
+    def finetune_runs(self, detector: str) -> List[Tuple[str, float, int]]:
+        runs = [(v, r, s) for v in MAIN_VARIANTS for r in self.args.ratios for s in self.args.seeds]
+        runs += [(v, 0.2, s) for v in self.args.ablations if v != "trail" for s in self.args.seeds
+                 if 0.2 in self.args.ratios]
+        return runs
+
+    def pretrain_variants(self, detector: str) -> List[str]:
+        return sorted({v for v, _, _ in self.finetune_runs(detector) if VARIANTS[v] is not None})
+
+    def estimate_hours(self, detector: str) -> float:
+        """Training iterations of the detector's runs x SEC_PER_ITER (evaluation and start-up not counted)."""
+        s, n_train = self.sizes, self.sizes.kitti_frames // 2
+        per_epoch = lambda frames: max(1, -(-frames // s.batch))  # noqa: E731  (ceil)
+        iters = sum(per_epoch(min(n_train, max(1, round(r * n_train)))) * s.finetune_epochs
+                    for _, r, _ in self.finetune_runs(detector))
+        iters += len(self.pretrain_variants(detector)) * per_epoch(s.waymo_frames) * s.pretrain_epochs
+        return iters * SEC_PER_ITER[detector] / 3600
+
+    # -- data
+    def simulate(self) -> None:
+        s = self.sizes
+        for root, fmt, frames, seed, extra in (
+                (self.waymo, "waymo", s.waymo_frames, 100, ["--frames_per_sequence", s.frames_per_sequence]),
+                (self.kitti, "kitti", s.kitti_frames, 0, [])):
+            stamp = f"{fmt} frames={frames} seed={seed} {extra}"
+            if (root / ".stamp").is_file() and (root / ".stamp").read_text() == stamp:
+                continue
+            _run([self.py, "-m", "pcdet_trail.datasets.synthetic", "--out", root, "--format", fmt, "--frames", frames,
+                  "--seed", seed, "--create_infos", *extra], self.out / "logs" / f"simulate_{fmt}.log")
+            (root / ".stamp").write_text(stamp)
+
+    def waymo_pretrain_cfg(self, detector: str) -> Path:
+        """A TrailPretrain cfg of the detector's backbone reading the Waymo-format set: the KITTI pre-training
+        cfg with OpenPCDet's waymo_dataset.yaml as its DATA_CONFIG base, Waymo's class names (labels are never
+        read), KITTI's 4 point features (x, y, z,
+        intensity: the first conv of the backbone keeps its shape), its voxel processor and TRAIL_VIEWS, and a z
+        range shifted to Waymo's vehicle frame (road at z = 0 instead of -1.73 m: +1.7 m, same grid)."""
+        import yaml
+
+        from pcdet_trail.config import cfg_from_yaml_file
+        from easydict import EasyDict
+
+        base = cfg_from_yaml_file(DETECTORS[detector][1], EasyDict())
+        pc_range = list(base.DATA_CONFIG.POINT_CLOUD_RANGE)
+        pc_range[2], pc_range[5] = pc_range[2] + 1.7, pc_range[5] + 1.7
+        data = {"_BASE_CONFIG_": "cfgs/dataset_configs/waymo_dataset.yaml", "UNLABELED": True,
+                "POINT_CLOUD_RANGE": pc_range, "SAMPLED_INTERVAL": {"train": 1, "test": 1},
+                "DATA_AUGMENTOR": {"DISABLE_AUG_LIST": ["placeholder"], "AUG_CONFIG_LIST": []},
+                "POINT_FEATURE_ENCODING": {"encoding_type": "absolute_coordinates_encoding",
+                                           "used_feature_list": ["x", "y", "z", "intensity"],
+                                           "src_feature_list": ["x", "y", "z", "intensity", "elongation"]},
+                "DATA_PROCESSOR": _plain(base.DATA_CONFIG.DATA_PROCESSOR),
+                "TRAIL_VIEWS": _plain(base.DATA_CONFIG.TRAIL_VIEWS)}
+        path = self.out / "cfgs" / f"{detector}_trail_waymo.yaml"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(yaml.safe_dump({"_BASE_CONFIG_": str(REPO / DETECTORS[detector][1]),
+                                        "CLASS_NAMES": ["Vehicle", "Pedestrian", "Cyclist"],  # unused: no labels
+                                        "DATA_CONFIG": data}, sort_keys=False))
+        return path
+
+    # -- runs
+    def _train_args(self, cfg_file, out_dir: Path, epochs: int, sets: Sequence, extra: Sequence = ()) -> List[str]:
+        return [str(a) for a in ["--cfg_file", cfg_file, "--output_dir", out_dir, "--epochs", epochs,
+                                 "--batch_size", self.sizes.batch, "--workers", self.args.workers,
+                                 "--max_ckpt_save_num", 1, "--logger_iter_interval", 50, *extra, "--set", *sets]]
+
+    def pretrain(self, detector: str, variant: str) -> Path:
+        out_dir = self.out / "runs" / detector / f"pretrain_{variant}"
+        ckpt = out_dir / "ckpt" / f"checkpoint_epoch_{self.sizes.pretrain_epochs}.pth"
+        if ckpt.is_file():
+            return ckpt
+        args = self._train_args(self.waymo_pretrain_cfg(detector), out_dir, self.sizes.pretrain_epochs,
+                                ["DATA_CONFIG.DATA_PATH", self.waymo, *VARIANTS[variant]])
+        _run([self.py, __file__, "--seeded_train", "0", "--", *args], out_dir / "run.log")
+        return ckpt
+
+    def finetune(self, detector: str, variant: str, ratio: float, seed: int) -> Path:
+        out_dir = self.out / "runs" / detector / f"finetune_{variant}_r{int(round(ratio * 100))}_s{seed}"
+        result = out_dir / "eval" / "eval_with_train" / f"epoch_{self.sizes.finetune_epochs}" / "val" / "result.txt"
+        if result.is_file():
+            return result
+        extra = [] if VARIANTS[variant] is None else ["--pretrained_model", self.pretrain(detector, variant)]
+        args = self._train_args(DETECTORS[detector][0], out_dir, self.sizes.finetune_epochs,
+                                ["DATA_CONFIG.DATA_PATH", self.kitti, "DATA_CONFIG.LABEL_RATIO", ratio,
+                                 "DATA_CONFIG.LABEL_RATIO_SEED", seed], extra)
+        _run([self.py, __file__, "--seeded_train", seed, "--", *args], out_dir / "run.log")
+        return result
+
+    # -- the whole thing
+    def run(self) -> Dict:
+        t0 = time.time()
+        dets = self.detectors()
+        plan = {d: self.finetune_runs(d) for d in dets}
+        total = sum(len(r) for r in plan.values())
+        print(f"[label_efficiency] {total} fine-tuning runs, {sum(len(self.pretrain_variants(d)) for d in dets)} "
+              f"pre-training runs, sizes {self.sizes}; estimated "
+              + ", ".join(f"{d} ~{self.estimate_hours(d):.1f} h" for d in dets)
+              + " of training on 2 idle cores (a rough guess; evaluation not counted)", flush=True)
+        if self.args.dry_run:
+            for d, runs in plan.items():
+                for v, r, s in runs:
+                    print(f"  {d} {v} ratio={r} seed={s}")
+            return {}
+        self.simulate()
+        self._save_wall(t0)
+        results: Dict = {}
+        done = 0
+        for d, runs in plan.items():
+            for v, r, s in runs:
+                done += 1
+                t = time.time()
+                print(f"[label_efficiency {done}/{total} | {(t - t0) / 60:.1f} min] {d} {v} {r:.0%} seed {s}",
+                      flush=True)
+                result = self.finetune(d, v, r, s)
+                results.setdefault(d, {}).setdefault(v, {}).setdefault(r, {})[s] = _moderate_map(result)
+                self._save_wall(t0)
+        (self.out / "results.json").write_text(json.dumps(_jsonable(results), indent=2))
+        self.report(results, self._save_wall(t0), time.time() - t0)
+        return results
+
+    def _save_wall(self, t0: float) -> float:
+        """Wall seconds over every invocation (a resumed run adds to the killed ones); returns the total."""
+        state = self.out / "wall_time_s.json"
+        spent = json.loads(state.read_text()) if state.is_file() else {"done": 0.0}
+        if not hasattr(self, "_wall_base"):
+            self._wall_base = float(spent["done"])
+        total = self._wall_base + (time.time() - t0)
+        state.write_text(json.dumps({"done": total}))
+        return total
+
+    def report(self, results: Dict, wall: float, this_wall: float) -> None:
+        md = [f"## Label efficiency on the simulator ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}"
+              f"{', smoke sizes' if self.args.smoke else ''})", "",
+              f"Command: `{_cmd_text(self.args.command)}`  ",
+              f"Machine: {_machine()}  ",
+              f"Wall time: {wall / 60:.1f} min over all invocations into this results folder (this invocation: "
+              f"{this_wall / 60:.1f} min)  ",
+              f"Sizes: {self.sizes.waymo_frames} Waymo-format frames for pre-training "
+              f"({self.sizes.pretrain_epochs} epochs), {self.sizes.kitti_frames} KITTI-format frames (half train, "
+              f"half val) for fine-tuning ({self.sizes.finetune_epochs} epochs), batch {self.sizes.batch}; seeds "
+              f"{list(self.args.seeds)}. Metric: moderate mAP, 3D AP R40 over {', '.join(CLASSES)} on the val half, "
+              f"mean ± std over seeds.", ""]
+        for det, by_variant in results.items():
+            md += [f"### {det}", "", "| pre-training | " + " | ".join(f"{r:.0%} labels" for r in self.args.ratios)
+                   + " |", "|---|" + "---|" * len(self.args.ratios)]
+            for v in MAIN_VARIANTS:
+                md.append(f"| {LABELS[v]} | " + " | ".join(_mean_std(by_variant.get(v, {}).get(r)) for r in
+                                                           self.args.ratios) + " |")
+            ablations = [v for v in ("scratch",) + ABLATION_VARIANTS if by_variant.get(v, {}).get(0.2)]
+            if [v for v in ablations if v not in ("scratch", "trail")]:
+                md += ["", f"Table-3 axes at 20 % labels ({det}):", "", "| variant | moderate mAP | Δ vs scratch |",
+                       "|---|---|---|"]
+                base = _mean(by_variant.get("scratch", {}).get(0.2))
+                for v in ablations:
+                    m = _mean(by_variant[v][0.2])
+                    delta = "n/a" if m is None or base is None else f"{m - base:+.2f}"
+                    md.append(f"| {LABELS[v]} | {_mean_std(by_variant[v][0.2])} | {delta} |")
+            plot = self.plot(det, by_variant)
+            md += ["", f"Plot: `{plot}`", ""]
+        text = "\n".join(md) + "\n"
+        (self.out / "results.md").write_text(text)
+        print("\n" + text, flush=True)
+        bench_md = Path(self.args.benchmarks_md)
+        bench_md.parent.mkdir(parents=True, exist_ok=True)
+        with open(bench_md, "a") as f:
+            if bench_md.stat().st_size == 0:
+                f.write("# Benchmarks (appended by the long benchmark scripts)\n\n")
+            f.write(text + "\n")
+        print(f"[label_efficiency] appended to {bench_md}", flush=True)
+
+    def plot(self, det: str, by_variant: Dict) -> Path:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
+        try:
+            ratios = list(self.args.ratios)
+            for v in MAIN_VARIANTS:
+                means = [_mean(by_variant.get(v, {}).get(r)) for r in ratios]
+                stds = [_std(by_variant.get(v, {}).get(r)) for r in ratios]
+                xs = [100 * r for r, m in zip(ratios, means) if m is not None]
+                if xs:
+                    ax.errorbar(xs, [m for m in means if m is not None],
+                                yerr=[s for s, m in zip(stds, means) if m is not None], marker="o", capsize=3,
+                                label=LABELS[v])
+            ax.set_xlabel("labelled fraction of the training frames (%)")
+            ax.set_ylabel("moderate mAP, 3D R40 (%)")
+            ax.set_title(f"{det}: label efficiency on simulated KITTI")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8)
+            path = self.out / f"label_efficiency_{det}.png"
+            fig.savefig(path, bbox_inches="tight")
+        finally:
+            plt.close(fig)
+        return path
+
+
+def _plain(value):
+    """EasyDict / list tree -> plain dicts and lists (for yaml.safe_dump)."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _moderate_map(result_file: Path) -> Optional[float]:
+    from pcdet_trail.engine.eval_utils import moderate_map
+
+    return moderate_map(result_file.read_text(), metric="3d", recall="R40", class_names=list(CLASSES))
+
+
+def _values(by_seed: Optional[Dict]) -> List[float]:
+    return [v for v in (by_seed or {}).values() if v is not None]
+
+
+def _mean(by_seed: Optional[Dict]) -> Optional[float]:
+    vals = _values(by_seed)
+    return float(np.mean(vals)) if vals else None
+
+
+def _std(by_seed: Optional[Dict]) -> float:
+    vals = _values(by_seed)
+    return float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0
+
+
+def _mean_std(by_seed: Optional[Dict]) -> str:
+    m = _mean(by_seed)
+    return "n/a" if m is None else f"{m:.2f} ± {_std(by_seed):.2f} (n={len(_values(by_seed))})"
+
+
+def _jsonable(results: Dict) -> Dict:
+    return {d: {v: {f"{r:g}": {str(s): m for s, m in by_seed.items()} for r, by_seed in by_r.items()}
+                for v, by_r in by_v.items()} for d, by_v in results.items()}
+
+
+def _machine() -> str:
+    import torch
+
+    cpu = platform.processor() or "cpu"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+    load = ", load average %.1f / %.1f / %.1f" % os.getloadavg() if hasattr(os, "getloadavg") else ""
+    return (f"{platform.node()}, {cpu}, {os.cpu_count()} cores, {gpu}, torch {torch.__version__} "
+            f"({torch.get_num_threads()} threads), Python {platform.python_version()}{load}")
+
+
+def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description="label-efficiency benchmark on simulated data (resumable)")
+    p.add_argument("--out", default="output/label_efficiency", help="results folder (data, runs, tables, plots)")
+    p.add_argument("--smoke", action="store_true", help="tiny sizes: checks the pipeline in minutes")
+    p.add_argument("--seeds", type=int, nargs="+", default=None, help="default 0 1 2 (--smoke: 0 1)")
+    p.add_argument("--ratios", type=float, nargs="+", default=None, help="default 0.2 0.5 1.0 (--smoke: 0.2 1.0)")
+    p.add_argument("--detectors", nargs="+", default=None, choices=sorted(DETECTORS),
+                   help="default second (a night); pointrcnn adds about two days at these sizes")
+    p.add_argument("--ablations", nargs="*", default=list(ABLATION_VARIANTS), choices=list(ABLATION_VARIANTS),
+                   help="Table-3 variants run at 20 %% (default all; none: --ablations)")
+    p.add_argument("--pretrain_epochs", type=int, default=None)
+    p.add_argument("--finetune_epochs", type=int, default=None)
+    p.add_argument("--workers", type=int, default=0)
+    p.add_argument("--benchmarks_md", default=None,
+                   help="markdown file appended to (default BENCHMARKS.md; --smoke: <out>/BENCHMARKS.md)")
+    p.add_argument("--dry_run", action="store_true", help="list the runs and stop")
+    args = p.parse_args(argv)
+    args.command = ["python", "benchmarks/label_efficiency.py", *(argv if argv is not None else sys.argv[1:])]
+    args.seeds = args.seeds if args.seeds is not None else ([0, 1] if args.smoke else [0, 1, 2])
+    args.ratios = args.ratios if args.ratios is not None else ([0.2, 1.0] if args.smoke else [0.2, 0.5, 1.0])
+    args.detectors = args.detectors or ["second"]
+    if args.benchmarks_md is None:
+        args.benchmarks_md = str(Path(args.out) / "BENCHMARKS.md") if args.smoke else str(REPO / "BENCHMARKS.md")
+    for r in args.ratios:
+        if not 0.0 < r <= 1.0:
+            p.error(f"--ratios: {r} is not in (0, 1]")
+    return args
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["--seeded_train"]:  # internal: python label_efficiency.py --seeded_train SEED -- <train.py args>
+        if len(argv) < 3 or argv[2] != "--":
+            raise SystemExit("label_efficiency: error: --seeded_train SEED -- <scripts/train.py arguments>")
+        return seeded_train(int(argv[1]), argv[3:])
+    Benchmark(parse_args(argv)).run()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,66 @@
+# TraIL-Det pre-training at CPU size (tests, quick experiments): the backbone of cfgs/kitti_models/second_tiny.yaml
+# (slim BEV backbone, z voxels of 0.1 m; same module names and shapes: x/y voxel size and range do not change
+# any weight shape), 0.2 m voxels over a +-25.6 m square range, at most 4000 voxels per view, 128 proposals and
+# a small MAE / D&S head. The checkpoint loads with
+# `scripts/train.py --cfg_file cfgs/kitti_models/second_tiny.yaml --pretrained_model <ckpt>`.
+_BASE_CONFIG_: cfgs/trail_models/second_kitti.yaml
+
+DATA_CONFIG:
+    POINT_CLOUD_RANGE: [-25.6, -25.6, -3, 25.6, 25.6, 1]
+    DATA_PROCESSOR:
+        - NAME: mask_points_and_boxes_outside_range
+          REMOVE_OUTSIDE_BOXES: True
+
+        - NAME: shuffle_points
+          SHUFFLE_ENABLED: {
+            'train': True,
+            'test': False
+          }
+
+        - NAME: transform_points_to_voxels
+          VOXEL_SIZE: [0.2, 0.2, 0.1]
+          MAX_POINTS_PER_VOXEL: 5
+          MAX_NUMBER_OF_VOXELS: {
+            'train': 4000,
+            'test': 4000
+          }
+    TRAIL_VIEWS:
+        SHARED_AUG: {FLIP_X: True, FLIP_Y: True, ROT_RANGE: [-0.3925, 0.3925], SCALE_RANGE: [0.95, 1.05]}
+        VIEW_AUG: {FLIP_X: True, FLIP_Y: True, ROT_RANGE: [-3.14159265, 3.14159265], SCALE_RANGE: [0.5, 1.5],
+                   DROPOUT: 0.1, MAX_POINTS: 20000}
+        NUM_RESERVED: 3000
+        CENTRAL_RATIO: 0.8
+        EGO_HALF_SIZE: 3.0
+        GROUND: {ENABLED: True, DISTANCE_THRESHOLD: 0.2, MAX_TRIALS: 50, FIT_POINTS: 5000, MARK_RATIO: 0.7, SEED: 0}
+        NUM_PROPOSALS: 128
+        MAX_OVERLAP: 2048
+
+MODEL:
+    BACKBONE_2D:
+        NAME: BaseBEVBackbone
+        LAYER_NUMS: [2, 2]
+        LAYER_STRIDES: [1, 2]
+        NUM_FILTERS: [64, 128]
+        UPSAMPLE_STRIDES: [1, 2]
+        NUM_UPSAMPLE_FILTERS: [128, 128]
+
+    TRAIL:
+        NSAMPLE: 16
+        RADIUS: 1.0
+        NEIGHBOUR_POOL: 8192
+        DESCRIPTOR:
+            ENABLED: True
+            K: 7
+            LEXSORT: True
+            NORMALIZE: none
+            RING_RESTRICTED: False
+            NUM_BEAMS: 64
+            RESIZE: [16, 7]
+            CENTER_ROW: mean
+        MAE: {D_MODEL: 64, NUM_LAYERS: 3, NUM_HEADS: 4, FFN_CHANNELS: 128, DROPOUT: 0.0}
+        HEAD: {HIDDEN: 64, EMBED: 32, NUM_PROTOTYPES: 16}
+        LOSS: {ALPHA: 1.0, BETA: 0.005, TEMPERATURE: 0.1, EPSILON: 0.03, ITERATIONS: 3}
+
+OPTIMIZATION:
+    BATCH_SIZE_PER_GPU: 1
+    NUM_EPOCHS: 2

@@ -1,0 +1,360 @@
+"""The quickstart's stages (scripts/quickstart.sh runs the set-up, then this): the paper's label-efficiency idea
+end to end on the built-in simulator, in minutes on a CPU.
+
+1. simulate a KITTI-format data set (`python -m pcdet_trail.datasets.synthetic`, infos + GT database);
+2. pre-train SECOND's backbone with TraIL-Det (TrailPretrain, `cfgs/trail_models/...`) on the training frames
+   without their labels (`DATA_CONFIG.UNLABELED True`);
+3. fine-tune SECOND (`cfgs/kitti_models/second_tiny.yaml`) on `LABEL_RATIO` of the labelled training frames,
+   from scratch and 4. from the pre-trained checkpoint (`--pretrained_model`), same seed, same schedule; each run
+   is evaluated on the val split by `scripts/train.py` (KITTI evaluator, R11 and R40);
+5. print one table shaped like the paper's Table 1 (Car / Pedestrian / Cyclist easy / moderate / hard 3D AP at
+   R40, moderate mAP, TraIL-Det - scratch), write it to `<out>/quickstart_table.md` and `results.json`, and
+   save PNGs under `<out>/vis/`: bird's-eye views of both models against the ground truth, the pre-training and
+   fine-tuning loss curves and AP bars, and an interactive 3D page (HTML) of the first val frame per model.
+
+Every step is the command line a user would type (printed before it runs). Before each stage a line shows the
+stage, the time spent and an estimate of the time left: per-stage costs (iterations x seconds per iteration on
+2 idle cores) rescaled by how fast the finished stages actually ran on this machine.
+
+    python -m pcdet_trail.engine.quickstart --data data/quickstart_kitti --out output/quickstart
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from pcdet_trail.config import ROOT_DIR as REPO
+from pcdet_trail.utils.errors import PcdetTrailError
+from pcdet_trail.utils.pickle_io import load_pickle
+FINETUNE_CFG = "cfgs/kitti_models/second_tiny.yaml"
+PRETRAIN_CFG = "cfgs/trail_models/second_tiny_kitti.yaml"
+CLASSES = ("Car", "Pedestrian", "Cyclist")
+DIFFICULTIES = ("easy", "moderate", "hard")
+# Seconds on 2 idle cores, used until a stage has run: ~1 s per SECOND-tiny fine-tuning iteration at batch 2
+# (the README's measurement); a TrailPretrain iteration (2 scenes, 4 views) measured 0.8x its CPU time.
+SEC_PER_FRAME_SIM = 0.8
+SEC_PER_ITER = {"pretrain": 1.0, "finetune": 1.0}
+SEC_PER_EVAL_FRAME = 0.6
+SEC_PER_START = 8.0  # python start-up, imports, model build
+
+
+class QuickstartError(PcdetTrailError):
+    """A stage failed or a required file is missing (one line, exit status 1)."""
+
+
+@dataclass
+class Stage:
+    name: str
+    title: str
+    estimate_s: float
+    run: Callable[[], None]
+    done: Callable[[], bool] = field(default=lambda: False)
+
+
+def _run(cmd: List[str], what: str) -> None:
+    print("$ " + " ".join(shlex.quote(str(c)) for c in cmd), flush=True)
+    proc = subprocess.run([str(c) for c in cmd], cwd=str(REPO))
+    if proc.returncode != 0:
+        raise QuickstartError(f"{what} failed (exit status {proc.returncode}); command: "
+                              + " ".join(shlex.quote(str(c)) for c in cmd))
+
+
+def _fmt(seconds: float) -> str:
+    seconds = max(0, int(round(seconds)))
+    return f"{seconds // 60}m{seconds % 60:02d}s"
+
+
+class Progress:
+    """Stage-level progress: elapsed time and time left, the static estimates rescaled by measured speed."""
+
+    def __init__(self, stages: Sequence[Stage], start_time: float):
+        self.stages, self.start_time = list(stages), start_time
+        self.measured: List[Tuple[float, float]] = []  # (estimate, actual) of the stages that ran
+
+    def time_left(self, index: int) -> float:
+        speed = 1.0
+        if self.measured:
+            speed = sum(a for _, a in self.measured) / max(sum(e for e, _ in self.measured), 1e-6)
+        return speed * sum(s.estimate_s for s in self.stages[index:])
+
+    def announce(self, index: int, skipped: bool = False) -> None:
+        stage = self.stages[index]
+        print(f"\n==== [quickstart {index + 1}/{len(self.stages)} | {_fmt(time.time() - self.start_time)} elapsed | "
+              f"about {_fmt(self.time_left(index))} left] {stage.title}{' (done earlier: skipped)' if skipped else ''}",
+              flush=True)
+
+    def run_all(self) -> None:
+        for index, stage in enumerate(self.stages):
+            if stage.done():
+                self.announce(index, skipped=True)
+                continue
+            self.announce(index)
+            t0 = time.time()
+            stage.run()
+            self.measured.append((stage.estimate_s, time.time() - t0))
+
+
+def _train_iters(frames: int, batch: int, epochs: int) -> int:
+    return max(1, math.ceil(frames / batch)) * epochs
+
+
+def _last_ckpt(run_dir: Path, epochs: int) -> Path:
+    return run_dir / "ckpt" / f"checkpoint_epoch_{epochs}.pth"
+
+
+def _result_dir(run_dir: Path, epochs: int) -> Path:
+    return run_dir / "eval" / "eval_with_train" / f"epoch_{epochs}" / "val"
+
+
+# ------------------------------------------------------------------------------------------ the table
+def ap_table(result_str: str, recall: str = "R40", metric: str = "3d") -> Dict[Tuple[str, str], float]:
+    """{(class, difficulty): AP} of one KITTI result.txt (the strict overlap of each class)."""
+    from pcdet_trail.engine.eval_utils import parse_kitti_result_str
+
+    out = {}
+    for (cls, rec, met), values in parse_kitti_result_str(result_str).items():
+        if rec == recall and met == metric:
+            out.update({(cls, d): float(v) for d, v in zip(DIFFICULTIES, values)})
+    return out
+
+
+def moderate_mean(table: Dict[Tuple[str, str], float], classes: Sequence[str] = CLASSES) -> Optional[float]:
+    values = [table[(c, "moderate")] for c in classes if (c, "moderate") in table]
+    return sum(values) / len(values) if values else None
+
+
+def format_table1(rows: Dict[str, Dict[Tuple[str, str], float]], caption: str,
+                  classes: Sequence[str] = CLASSES, diff_row: Optional[Tuple[str, str, str]] = None) -> str:
+    """A markdown table shaped like the paper's Table 1: Pre-train. | mAP (Mod.) | <class> Easy Mod. Hard ...;
+    `diff_row = (label, a, b)` adds the row a - b."""
+    head = ["Pre-train.", "mAP (Mod.)"] + [f"{c} {d}" for c in classes for d in ("Easy", "Mod.", "Hard")]
+    lines = [caption, "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+
+    def cells(table: Dict[Tuple[str, str], float]) -> List[Optional[float]]:
+        return [moderate_mean(table, classes)] + [table.get((c, d)) for c in classes for d in DIFFICULTIES]
+
+    def fmt(v: Optional[float], signed: bool = False) -> str:
+        return "n/a" if v is None else (f"{v:+.2f}" if signed else f"{v:.2f}")
+
+    for name, table in rows.items():
+        lines.append("| " + " | ".join([name] + [fmt(v) for v in cells(table)]) + " |")
+    if diff_row is not None:
+        label, a, b = diff_row
+        diffs = [None if x is None or y is None else x - y for x, y in zip(cells(rows[a]), cells(rows[b]))]
+        lines.append("| " + " | ".join([label] + [fmt(v, signed=True) for v in diffs]) + " |")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------ the pipeline
+class Quickstart:
+    def __init__(self, args: argparse.Namespace):
+        self.args = args
+        self.data = Path(args.data).resolve()
+        self.out = Path(args.out).resolve()
+        self.py = sys.executable
+        n_train = max(1, args.frames // 2)  # the simulator splits the labelled frames half train, half val
+        self.n_train, self.n_val = n_train, max(1, args.frames - n_train)
+        self.n_labelled = min(n_train, max(1, int(round(args.label_ratio * n_train))))
+        self.runs = {"scratch": self.out / "finetune_scratch", "trail": self.out / "finetune_trail"}
+        self.pre_dir = self.out / "pretrain"
+
+    # -- stages
+    def stages(self) -> List[Stage]:
+        a = self.args
+        ft_cost = (SEC_PER_START + SEC_PER_ITER["finetune"] * _train_iters(self.n_labelled, a.batch, a.finetune_epochs)
+                   + SEC_PER_EVAL_FRAME * self.n_val)
+        stamp = f"frames={a.frames} seed={a.seed}"
+        return [
+            Stage("simulate", f"simulating {a.frames} KITTI-format frames (+ infos, GT database) into {self.data}",
+                  SEC_PER_START + SEC_PER_FRAME_SIM * a.frames * 1.1, self.simulate,
+                  lambda: (self.data / "kitti_infos_val.pkl").is_file()
+                  and (self.data / ".quickstart_stamp").is_file()
+                  and (self.data / ".quickstart_stamp").read_text().strip() == stamp),
+            Stage("pretrain", f"pre-training SECOND's backbone with TraIL-Det on the {self.n_train} training frames, "
+                              f"labels unused ({a.pretrain_epochs} epochs)",
+                  SEC_PER_START + SEC_PER_ITER["pretrain"] * _train_iters(self.n_train, a.batch, a.pretrain_epochs),
+                  self.pretrain, lambda: _last_ckpt(self.pre_dir, a.pretrain_epochs).is_file()),
+            Stage("scratch", f"fine-tuning SECOND from scratch on {a.label_ratio:.0%} of the labels "
+                             f"({self.n_labelled} of {self.n_train} frames, {a.finetune_epochs} epochs), then evaluating",
+                  ft_cost, lambda: self.finetune("scratch"),
+                  lambda: (_result_dir(self.runs["scratch"], a.finetune_epochs) / "result.txt").is_file()),
+            Stage("trail", f"fine-tuning SECOND from the TraIL-Det checkpoint on the same "
+                           f"{self.n_labelled} frames, same seed and schedule, then evaluating",
+                  ft_cost, lambda: self.finetune("trail"),
+                  lambda: (_result_dir(self.runs["trail"], a.finetune_epochs) / "result.txt").is_file()),
+            Stage("report", "comparing the two fine-tunings (Table 1 of the paper) and saving the PNGs",
+                  SEC_PER_START + 4.0 * a.vis_frames + 6.0, self.report),
+        ]
+
+    def simulate(self) -> None:
+        import shutil
+
+        if self.data.exists():
+            if any(self.data.iterdir()) and not (self.data / ".quickstart_stamp").is_file():
+                raise QuickstartError(f"--data {self.data}: the folder exists and is not a quickstart data set "
+                                      f"(no .quickstart_stamp); refusing to overwrite it, pick another folder")
+            shutil.rmtree(self.data)
+        self.data.mkdir(parents=True)
+        (self.data / ".quickstart_stamp").write_text("incomplete\n")  # a killed simulation may be overwritten
+        _run([self.py, "-m", "pcdet_trail.datasets.synthetic", "--out", self.data, "--format", "kitti",
+              "--frames", self.args.frames, "--seed", self.args.seed, "--create_infos"], "simulating the data set")
+        (self.data / ".quickstart_stamp").write_text(f"frames={self.args.frames} seed={self.args.seed}\n")
+
+    def _train_cmd(self, cfg_file: str, out_dir: Path, epochs: int, extra_set: Sequence[str],
+                   extra_args: Sequence[str] = ()) -> List[str]:
+        a = self.args
+        return [self.py, "scripts/train.py", "--cfg_file", cfg_file, "--output_dir", out_dir, "--epochs", epochs,
+                "--batch_size", a.batch, "--workers", a.workers, "--fix_random_seed",
+                "--logger_iter_interval", a.log_interval, "--max_ckpt_save_num", 1, *extra_args,
+                "--set", "DATA_CONFIG.DATA_PATH", self.data, *extra_set]
+
+    def pretrain(self) -> None:
+        cfg_file = self.args.pretrain_cfg
+        if not (REPO / cfg_file).is_file() and not Path(cfg_file).is_file():
+            raise QuickstartError(f"pre-training cfg {cfg_file} not found: TraIL-Det pre-training (TrailPretrain, "
+                                  f"cfgs/trail_models/) is not in this checkout; nothing to fine-tune from")
+        _run(self._train_cmd(cfg_file, self.pre_dir, self.args.pretrain_epochs, ["DATA_CONFIG.UNLABELED", "True"]),
+             "TraIL-Det pre-training")
+
+    def finetune(self, which: str) -> None:
+        a = self.args
+        extra = []
+        if which == "trail":
+            ckpt = _last_ckpt(self.pre_dir, a.pretrain_epochs)
+            if not ckpt.is_file():
+                raise QuickstartError(f"pre-trained checkpoint {ckpt} missing: run the pre-training stage first")
+            extra = ["--pretrained_model", ckpt]
+        _run(self._train_cmd(FINETUNE_CFG, self.runs[which], a.finetune_epochs,
+                             ["DATA_CONFIG.LABEL_RATIO", a.label_ratio, "DATA_CONFIG.LABEL_RATIO_SEED", a.seed], extra),
+             f"fine-tuning ({which})")
+
+    # -- report
+    def report(self) -> None:
+        a = self.args
+        names = {"scratch": "Scratch", "trail": "TraIL-Det (ours)"}
+        tables, annos = {}, {}
+        for key, run_dir in self.runs.items():
+            result_dir = _result_dir(run_dir, a.finetune_epochs)
+            if not (result_dir / "result.txt").is_file():
+                raise QuickstartError(f"{result_dir / 'result.txt'} missing: the {key} fine-tuning did not finish")
+            tables[names[key]] = ap_table((result_dir / "result.txt").read_text())
+            annos[names[key]] = load_pickle(result_dir / "result.pkl", list, what="result file")
+        caption = (f"SECOND (second_tiny) fine-tuned on {a.label_ratio:.0%} of the labels ({self.n_labelled} of "
+                   f"{self.n_train} simulated KITTI frames, {a.finetune_epochs} epochs), 3D AP at R40 on the "
+                   f"{self.n_val} val frames; TraIL-Det pre-trained {a.pretrain_epochs} epochs on the "
+                   f"{self.n_train} training frames without labels; seed {a.seed}.")
+        text = format_table1(tables, caption, diff_row=("TraIL-Det - Scratch", names["trail"], names["scratch"]))
+        print("\n" + text + "\n", flush=True)
+        (self.out / "quickstart_table.md").write_text(text + "\n")
+        summary = {name: {"moderate_mAP_R40": moderate_mean(t), "AP_R40": {f"{c}/{d}": v for (c, d), v in t.items()}}
+                   for name, t in tables.items()}
+        (self.out / "results.json").write_text(json.dumps(summary, indent=2))
+        for path in self.save_pngs(tables, annos, names):
+            print(f"saved {path}")
+
+    def save_pngs(self, tables: Dict, annos: Dict, names: Dict[str, str]) -> List[Path]:
+        from pcdet_trail.engine.tb_logger import read_scalars
+        from pcdet_trail.engine.visualization import save_ap_bars, save_comparison_frames, save_loss_curve
+
+        vis = self.out / "vis"
+        paths = [save_ap_bars(vis / "ap_bars.png", tables, CLASSES,
+                              title=f"3D AP (R40), {self.args.label_ratio:.0%} labels: scratch vs TraIL-Det")]
+        pre = read_scalars(self.pre_dir / "tensorboard")
+        pre_tags = ["train/loss", "train/loss_ipd", "train/loss_ics"]  # total = alpha IPD + beta ICS (D&S terms)
+        paths.append(save_loss_curve(vis / "loss_pretrain.png", pre, tags=pre_tags,
+                                     title="TraIL-Det pre-training loss (no labels)"))
+        ft = {}
+        for key, run_dir in self.runs.items():
+            for tag, values in read_scalars(run_dir / "tensorboard").items():
+                if tag == "train/loss":
+                    ft[f"{names[key]}: train/loss"] = values
+        paths.append(save_loss_curve(vis / "loss_finetune.png", ft, tags=sorted(ft),
+                                     title=f"fine-tuning loss, {self.args.label_ratio:.0%} labels"))
+        dataset = self._val_dataset()
+        paths += save_comparison_frames(dataset, annos, vis, self.args.vis_frames, self.args.score_thresh)
+        return paths + self.save_pages(dataset, annos, vis)
+
+    def save_pages(self, dataset, annos: Dict[str, List[dict]], vis: Path) -> List[Path]:
+        """`view3d_<frame>_<model>.html`: the interactive 3D page of the first val frame for each model."""
+        from pcdet_trail.engine.viewer3d import save_viewer_html
+
+        sample = dataset[0] if len(dataset) else None
+        if sample is None:
+            return []
+        frame_id, names, paths = str(sample.get("frame_id", 0)), list(dataset.class_names), []
+        gt = sample.get("gt_boxes")  # (M, 8): box + 1-based label
+        for tag, (model, model_annos) in zip(("scratch", "trail"), annos.items()):
+            anno = next((a for a in model_annos if str(a.get("frame_id")) == frame_id), {})
+            scores = np.asarray(anno.get("score", np.zeros(0)), dtype=np.float32)  # (P,)
+            keep = scores >= self.args.score_thresh
+            boxes = np.asarray(anno.get("boxes_lidar", np.zeros((0, 7))), dtype=np.float32).reshape(-1, 7)[keep]
+            labels = [names.index(n) + 1 if n in names else 0 for n in np.asarray(anno.get("name", []))[keep]]
+            paths.append(save_viewer_html(
+                vis / f"view3d_{frame_id}_{tag}.html", sample.get("points"),
+                gt_boxes=None if gt is None else gt[:, :7], gt_labels=None if gt is None else gt[:, 7].astype(int),
+                pred_boxes=boxes, pred_labels=labels, pred_scores=scores[keep], class_names=names,
+                title=f"{model}, frame {frame_id}: predictions with score >= {self.args.score_thresh:g}"))
+        return paths
+
+    def _val_dataset(self):
+        from pcdet_trail.datasets import build_dataloader
+        from pcdet_trail.engine.cli import load_cfg, reset_global_cfg
+
+        cfg = load_cfg(str(REPO / FINETUNE_CFG), ["DATA_CONFIG.DATA_PATH", str(self.data)], reset_global_cfg())
+        dataset, _, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=1, dist=False, workers=0,
+                                         training=False)
+        return dataset
+
+
+def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description="TraIL-Det end to end on simulated KITTI data (scripts/quickstart.sh)")
+    p.add_argument("--data", default="data/quickstart_kitti", help="where the simulated data set goes")
+    p.add_argument("--out", default="output/quickstart", help="the experiment folder (runs, table, vis/)")
+    p.add_argument("--frames", type=int, default=40, help="labelled frames simulated (half train, half val)")
+    p.add_argument("--seed", type=int, default=0, help="simulator seed and label-subset seed")
+    p.add_argument("--label_ratio", type=float, default=0.2, help="fraction of the training labels fine-tuned on")
+    p.add_argument("--pretrain_epochs", type=int, default=16, help="over all training frames (160 iterations)")
+    p.add_argument("--finetune_epochs", type=int, default=100, help="over the labelled frames (200 iterations)")
+    p.add_argument("--batch", type=int, default=2)
+    p.add_argument("--workers", type=int, default=0)
+    p.add_argument("--log_interval", type=int, default=10)
+    p.add_argument("--vis_frames", type=int, default=4, help="val frames drawn as bird's-eye views")
+    p.add_argument("--score_thresh", type=float, default=0.3)
+    p.add_argument("--pretrain_cfg", default=PRETRAIN_CFG, help="TrailPretrain cfg of SECOND's backbone")
+    p.add_argument("--start_time", type=float, default=None, help="epoch seconds the run began (ETA includes it)")
+    args = p.parse_args(argv)
+    for key in ("frames", "pretrain_epochs", "finetune_epochs", "batch"):
+        if getattr(args, key) < 1:
+            p.error(f"--{key} must be >= 1, got {getattr(args, key)}")
+    if args.frames < 2:
+        p.error("--frames must be >= 2 (half train, half val)")
+    if not 0.0 < args.label_ratio <= 1.0:
+        p.error(f"--label_ratio must be in (0, 1], got {args.label_ratio}")
+    return args
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = parse_args(argv)
+    qs = Quickstart(args)
+    qs.out.mkdir(parents=True, exist_ok=True)
+    start = args.start_time or time.time()
+    Progress(qs.stages(), start).run_all()
+    print(f"\n==== [quickstart done in {_fmt(time.time() - start)}] table {qs.out / 'quickstart_table.md'}, "
+          f"PNGs {qs.out / 'vis'}, runs {qs.pre_dir}, {qs.runs['scratch']}, {qs.runs['trail']}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    from pcdet_trail.engine.cli import run_guarded
+
+    sys.exit(run_guarded(lambda: main(), "quickstart"))

@@ -1,0 +1,242 @@
+"""`TrailPretrain`: TraIL-Det self-supervised pre-training (paper §3) as an OpenPCDet detector.
+
+The backbone chain of a fine-tuning detector is built under OpenPCDet's module names (`vfe`, `backbone_3d`,
+`map_to_bev_module`, `backbone_2d`), so a pre-training checkpoint is an ordinary checkpoint whose backbone
+keys load into SECONDNet / PVRCNN / CenterPoint (voxel chain) or PointRCNN (`BACKBONE_3D: PointNet2MSG`
+alone). Everything after the backbone reads only the batch_dict contract:
+
+* voxel chain: `spatial_features_2d` (B, C, H, W), stride = grid width / W (bilinear BEV sampling);
+* point chain: `point_features` (M, C) and `point_coords` (M, 4) (3-NN inverse-distance interpolation);
+* the paired views of `pcdet_trail/trail/views.py`: `points`, `trail_centers` (B, N, 3), b = 2·scene + view.
+
+Forward: backbone -> proposals (neighbour pool, ball query K / r around the centres) -> features F at the
+centre and its K neighbours -> TraIL rows of the K neighbours (PDD(k), resized to (K, W_t)) -> P* = F ⊕ TraIL
+-> (optional input projection to D_MODEL) -> TraIL MAE (query = centre, keys/values from x_n - x_c) -> D&S head ->
+IPD + ICS losses. `MODEL.TRAIL` keys (defaults in `TrailPretrainConfig`):
+
+    NSAMPLE 16, RADIUS 1.0, NEIGHBOUR_POOL 65536,
+    DESCRIPTOR: {ENABLED True (False = ProposalContrast-style baseline, backbone features only), K 7,
+                 LEXSORT True, NORMALIZE none, RING_RESTRICTED False (R-TraIL), NUM_BEAMS 64, RESIZE [16, 7],
+                 CENTER_ROW mean (mean of the rows | first: the centre's own row, point-aligned without lexsort)},
+    MAE: {D_MODEL null (= the width of P*, no input projection), ATTN_CHANNELS null (Q/K/V width D, = D_MODEL; the
+          shipped cfgs use 128, ProposalContrast's encoder width C/4), NUM_LAYERS 3, NUM_HEADS 4 (1 = multi-head off), FFN_CHANNELS null
+          (= 2 D_MODEL), DROPOUT 0.0, RELATIVE_TO input (x_n - x_c of the input | layer: of each layer's query)},
+    HEAD: {HIDDEN 256, EMBED 128, NUM_PROTOTYPES 128},
+    LOSS: {ALPHA 1.0, BETA 0.005, TEMPERATURE 0.1, EPSILON 0.03, ITERATIONS 3, ICS_TEMPERATURE null (= TEMPERATURE),
+           IPD_FORM code (NT-Xent over both views, ProposalContrast's code) | paper (other view only)}.
+
+It has no predictions (`has_predictions = False`): a training run ends without the after-training
+evaluation, and `forward` returns the loss in eval mode too.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Dict, Optional, Tuple
+
+import torch
+import torch.nn as nn
+
+from pcdet_trail.trail import proposals, transfer  # noqa: F401  (transfer registers the checkpoint rule)
+from pcdet_trail.trail.bev_sampling import bev_bilinear_sample, bev_stride, point_feature_interpolate
+from pcdet_trail.trail.descriptor import ring_index, trail_descriptor
+from pcdet_trail.trail.heads import DSHead
+from pcdet_trail.trail.losses import DSLoss
+from pcdet_trail.trail.mae import TrailMAE
+from pcdet_trail.utils.errors import ConfigError
+
+from .detector3d_template import Detector3DTemplate
+
+_BLOCK_KEYS = {
+    "": {"NSAMPLE", "RADIUS", "NEIGHBOUR_POOL", "DESCRIPTOR", "MAE", "HEAD", "LOSS"},
+    "DESCRIPTOR": {"ENABLED", "K", "LEXSORT", "NORMALIZE", "RING_RESTRICTED", "NUM_BEAMS", "RESIZE", "CENTER_ROW"},
+    "MAE": {"D_MODEL", "ATTN_CHANNELS", "NUM_LAYERS", "NUM_HEADS", "FFN_CHANNELS", "DROPOUT", "RELATIVE_TO"},
+    "HEAD": {"HIDDEN", "EMBED", "NUM_PROTOTYPES"},
+    "LOSS": {"ALPHA", "BETA", "TEMPERATURE", "EPSILON", "ITERATIONS", "ICS_TEMPERATURE", "IPD_FORM"},
+}
+
+
+def _block(cfg: Optional[dict], name: str) -> dict:
+    block = dict(cfg or {})
+    unknown = sorted(set(block) - _BLOCK_KEYS[name])
+    where = "MODEL.TRAIL" + (f".{name}" if name else "")
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {unknown}; known: {', '.join(sorted(_BLOCK_KEYS[name]))}")
+    return block
+
+
+@dataclass
+class TrailPretrainConfig:
+    nsample: int = 16
+    radius: float = 1.0
+    neighbour_pool: int = 65536
+    use_trail: bool = True
+    k: int = 7
+    lexsort: bool = True
+    normalize: str = "none"
+    ring_restricted: bool = False
+    num_beams: int = 64
+    resize: Tuple[int, int] = (16, 7)
+    center_row: str = "mean"
+    mae: Dict[str, Any] = field(default_factory=dict)
+    head: Dict[str, Any] = field(default_factory=dict)
+    loss: Dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_cfg(cls, cfg: Optional[dict]) -> "TrailPretrainConfig":
+        top = _block(cfg, "")
+        desc = _block(top.get("DESCRIPTOR"), "DESCRIPTOR")
+        out = cls(nsample=int(top.get("NSAMPLE", 16)), radius=float(top.get("RADIUS", 1.0)),
+                  neighbour_pool=int(top.get("NEIGHBOUR_POOL", 65536)),
+                  use_trail=bool(desc.get("ENABLED", True)), k=int(desc.get("K", 7)),
+                  lexsort=bool(desc.get("LEXSORT", True)), normalize=str(desc.get("NORMALIZE", "none")),
+                  ring_restricted=bool(desc.get("RING_RESTRICTED", False)),
+                  num_beams=int(desc.get("NUM_BEAMS", 64)),
+                  resize=tuple(int(x) for x in desc.get("RESIZE", (16, 7))),
+                  center_row=str(desc.get("CENTER_ROW", "mean")),
+                  mae=_block(top.get("MAE"), "MAE"), head=_block(top.get("HEAD"), "HEAD"),
+                  loss=_block(top.get("LOSS"), "LOSS"))
+        if len(out.resize) != 2 or out.resize[0] != out.nsample:
+            raise ConfigError(f"MODEL.TRAIL.DESCRIPTOR.RESIZE: expected [NSAMPLE, width] (one TraIL row per "
+                              f"neighbour, NSAMPLE={out.nsample}), got {list(out.resize)}")
+        if out.center_row not in ("mean", "first"):
+            raise ConfigError(f"MODEL.TRAIL.DESCRIPTOR.CENTER_ROW: expected 'mean' or 'first', got {out.center_row!r}")
+        if out.nsample < 2 or out.radius <= 0:
+            raise ConfigError(f"MODEL.TRAIL: expected NSAMPLE >= 2 and RADIUS > 0, got {out.nsample}, {out.radius}")
+        return out
+
+
+class TrailPretrain(Detector3DTemplate):
+    """Backbone + TraIL proposals + MAE + D&S losses; training returns ({'loss'}, tb_dict, disp_dict)."""
+
+    has_predictions = False
+
+    def __init__(self, model_cfg, num_class: int, dataset):
+        super().__init__(model_cfg=model_cfg, num_class=num_class, dataset=dataset)
+        for key in ("DENSE_HEAD", "POINT_HEAD", "ROI_HEAD", "PFE"):
+            if model_cfg.get(key, None) is not None:
+                raise ConfigError(f"MODEL.{key}: TrailPretrain builds only the backbone chain (VFE, BACKBONE_3D, "
+                                  f"MAP_TO_BEV, BACKBONE_2D); remove {key} from the pre-training cfg")
+        self.module_topology = ["vfe", "backbone_3d", "map_to_bev_module", "backbone_2d"]
+        self.module_list = self.build_networks()
+        self.trail_cfg = TrailPretrainConfig.from_cfg(model_cfg.get("TRAIL", None))
+        self.uses_bev = self.backbone_2d is not None or self.map_to_bev_module is not None
+        channels = self._backbone_channels()
+        self._build_trail_modules(channels)
+
+    def _backbone_channels(self) -> int:
+        """C of `spatial_features_2d` (OpenPCDet's `num_bev_features`) or of `point_features`."""
+        if self.backbone_2d is not None:
+            return int(self.backbone_2d.num_bev_features)
+        if self.map_to_bev_module is not None:
+            return int(self.map_to_bev_module.num_bev_features)
+        if self.backbone_3d is None:
+            raise ConfigError("MODEL.BACKBONE_3D: TrailPretrain needs a backbone (voxel chain or PointNet2MSG)")
+        return int(self.backbone_3d.num_point_features)
+
+    def _build_trail_modules(self, channels: int) -> None:
+        cfg = self.trail_cfg
+        in_channels = channels + (cfg.resize[1] if cfg.use_trail else 0)
+        d_model = int(cfg.mae.get("D_MODEL") or in_channels)  # default: P* enters the MAE as it is
+        self.trail_input = nn.Identity() if in_channels == d_model else nn.Linear(in_channels, d_model)
+        self.trail_mae = TrailMAE(d_model, num_layers=int(cfg.mae.get("NUM_LAYERS", 3)),
+                                  num_heads=int(cfg.mae.get("NUM_HEADS", 4)),
+                                  ffn_channels=cfg.mae.get("FFN_CHANNELS", None),
+                                  dropout=float(cfg.mae.get("DROPOUT", 0.0)),
+                                  relative_to=str(cfg.mae.get("RELATIVE_TO", "input")),
+                                  attn_channels=cfg.mae.get("ATTN_CHANNELS", None))
+        self.trail_head = DSHead(d_model, hidden=int(cfg.head.get("HIDDEN", 256)),
+                                 embed=int(cfg.head.get("EMBED", 128)),
+                                 num_prototypes=int(cfg.head.get("NUM_PROTOTYPES", 128)))
+        self.trail_loss = DSLoss(alpha=float(cfg.loss.get("ALPHA", 1.0)), beta=float(cfg.loss.get("BETA", 0.005)),
+                                 temperature=float(cfg.loss.get("TEMPERATURE", 0.1)),
+                                 epsilon=float(cfg.loss.get("EPSILON", 0.03)),
+                                 iterations=int(cfg.loss.get("ITERATIONS", 3)),
+                                 ics_temperature=cfg.loss.get("ICS_TEMPERATURE", None),
+                                 ipd_form=str(cfg.loss.get("IPD_FORM", "code")))
+
+    # ------------------------------------------------------------------------------------------ stages
+    def run_backbone(self, batch_dict: dict) -> dict:
+        for cur_module in self.module_list:
+            batch_dict = cur_module(batch_dict)
+        return batch_dict
+
+    def group(self, batch_dict: dict) -> Dict[str, torch.Tensor]:
+        """Neighbour pool + ball query: {'centers' (B, N, 3), 'pool_xyz' (B, P, 3), 'idx', 'valid' (B, N, K),
+        'neighbours' (B, N, K, 3)}."""
+        if "trail_centers" not in batch_dict:
+            raise ValueError("TrailPretrain: batch_dict has no 'trail_centers'; set DATA_CONFIG.TRAIL_VIEWS "
+                             "(paired views) in the pre-training cfg")
+        centers = batch_dict["trail_centers"].float()  # (B, N, 3)
+        batch_size = centers.shape[0]
+        if batch_size % 2:
+            raise ValueError(f"TrailPretrain: expected 2 views per scene (an even batch), got {batch_size}")
+        pool_xyz, _ = proposals.neighbour_pool(batch_dict["points"], batch_size, self.trail_cfg.neighbour_pool,
+                                               centers)
+        idx, valid = proposals.group_proposals(pool_xyz, centers, self.trail_cfg.radius, self.trail_cfg.nsample)
+        return {"centers": centers, "pool_xyz": pool_xyz, "idx": idx, "valid": valid,
+                "neighbours": proposals.gather_points(pool_xyz, idx)}
+
+    def sample_features(self, batch_dict: dict, xyz: torch.Tensor) -> torch.Tensor:
+        """Backbone features at xyz (B, Q, 3) -> (B, Q, C)."""
+        if self.uses_bev:
+            key = "spatial_features_2d" if "spatial_features_2d" in batch_dict else "spatial_features"
+            features = batch_dict[key]  # (B, C, H, W)
+            stride = bev_stride(self.dataset.grid_size[0], features.shape[-1])
+            return bev_bilinear_sample(features, xyz, self.dataset.point_cloud_range, self.dataset.voxel_size, stride)
+        return point_feature_interpolate(batch_dict["point_coords"], batch_dict["point_features"], xyz)
+
+    def trail_rows(self, group: Dict[str, torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
+        """TraIL of each ball: rows (B, N, K, W_t) aligned with the K neighbour slots, centre row (B, N, W_t)."""
+        cfg = self.trail_cfg
+        batch, num, nsample, _ = group["neighbours"].shape
+        ring_ids = None
+        if cfg.ring_restricted:  # rings over each view's neighbour pool (its centres + a random point subset)
+            rings = torch.stack([ring_index(frame, num_beams=cfg.num_beams) for frame in group["pool_xyz"]])
+            ring_ids = torch.gather(rings, 1, group["idx"].reshape(batch, -1)).reshape(batch * num, nsample)
+        with torch.no_grad():  # with lexsort, the valid rows are stretched to RESIZE[0] (rank-aligned rows)
+            trail = trail_descriptor(group["neighbours"].reshape(batch * num, nsample, 3),
+                                     group["valid"].reshape(batch * num, nsample), k=cfg.k, lexsort=cfg.lexsort,
+                                     normalize=cfg.normalize, ring_ids=ring_ids, out_size=cfg.resize,
+                                     radius=cfg.radius)  # (B*N, K, W_t)
+            trail = trail.reshape(batch, num, nsample, cfg.resize[1])
+        centre = trail.mean(dim=2) if cfg.center_row == "mean" else trail[:, :, 0]
+        return trail, centre
+
+    def proposal_features(self, batch_dict: dict, group: Dict[str, torch.Tensor],
+                          trail: Optional[Tuple[torch.Tensor, torch.Tensor]]) -> Tuple[torch.Tensor, torch.Tensor]:
+        """P*: x_c (B*N, D), x_n (B*N, K, D) after the input projection."""
+        batch, num, nsample, _ = group["neighbours"].shape
+        query = torch.cat([group["centers"][:, :, None], group["neighbours"]], dim=2)  # (B, N, 1 + K, 3)
+        feats = self.sample_features(batch_dict, query.reshape(batch, -1, 3)).reshape(batch, num, 1 + nsample, -1)
+        x_c, x_n = feats[:, :, 0], feats[:, :, 1:]
+        if trail is not None:
+            rows, centre = trail
+            x_c = torch.cat([x_c, centre.to(x_c.dtype)], dim=-1)
+            x_n = torch.cat([x_n, rows.to(x_n.dtype)], dim=-1)
+        x_c, x_n = self.trail_input(x_c), self.trail_input(x_n)
+        return x_c.reshape(batch * num, -1), x_n.reshape(batch * num, nsample, -1)
+
+    def embed(self, x_c: torch.Tensor, x_n: torch.Tensor, valid: torch.Tensor, batch: int):
+        """MAE + D&S head: z, s with rows ordered (scene, view, proposal): (S, 2, N, E), (S, 2, N, P)."""
+        y = self.trail_mae(x_c, x_n, valid.reshape(x_c.shape[0], -1))  # (B*N, D)
+        z, s = self.trail_head(y)
+        return z.reshape(batch // 2, 2, -1, z.shape[-1]), s.reshape(batch // 2, 2, -1, s.shape[-1])
+
+    def compute_loss(self, z: torch.Tensor, s: torch.Tensor) -> Tuple[torch.Tensor, dict]:
+        """IPD + ICS over all scenes of the batch (views 1 and 2 paired row by row)."""
+        z1, z2 = z[:, 0].reshape(-1, z.shape[-1]), z[:, 1].reshape(-1, z.shape[-1])  # (S*N, E)
+        s1, s2 = s[:, 0].reshape(-1, s.shape[-1]), s[:, 1].reshape(-1, s.shape[-1])
+        return self.trail_loss(z1, z2, s1, s2)
+
+    # ----------------------------------------------------------------------------------------- forward
+    def forward(self, batch_dict: dict):
+        """({'loss': loss}, tb_dict, disp_dict), in training and in eval mode (there are no predictions)."""
+        batch_dict = self.run_backbone(batch_dict)
+        group = self.group(batch_dict)
+        trail = self.trail_rows(group) if self.trail_cfg.use_trail else None
+        x_c, x_n = self.proposal_features(batch_dict, group, trail)
+        z, s = self.embed(x_c, x_n, group["valid"], group["centers"].shape[0])
+        loss, tb_dict = self.compute_loss(z, s)
+        tb_dict = {k: (v.item() if isinstance(v, torch.Tensor) else v) for k, v in tb_dict.items()}
+        tb_dict["trail_valid_neighbours"] = group["valid"].float().sum(-1).mean().item()
+        return {"loss": loss}, tb_dict, {}

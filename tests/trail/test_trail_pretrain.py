@@ -1,0 +1,149 @@
+"""TrailPretrain: BEV / point feature sampling, cfg variants, a few pre-training steps with a falling loss
+(transfer into the fine-tuning detectors: test_trail_transfer.py; scripts/train.py: test_trail_train_script.py)."""
+import copy
+
+import numpy as np
+import pytest
+import torch
+from easydict import EasyDict
+
+from pcdet_trail.datasets.dataset import ROOT_DIR
+from pcdet_trail.models import build_network, load_data_to_device
+from pcdet_trail.trail.bev_sampling import bev_bilinear_sample, point_feature_interpolate
+from pcdet_trail.utils.errors import ConfigError
+from trail_helpers import BACKBONE_MODULES, TINY, kitti_root, load_cfg, make_dataset  # noqa: F401 (fixture)
+
+# ----------------------------------------------------------------------------------------------- sampling
+def test_bev_sampling_is_bilinear_with_exact_pixels():
+    torch.manual_seed(0)
+    features = torch.randn(2, 3, 6, 8)  # (B, C, H, W)
+    pcr, voxel, stride = [0.0, -4.0, -3.0, 6.4, 4.0, 1.0], [0.1, 0.1, 0.2], 8.0  # a pixel is 0.8 m
+    # pixel (v=2, u=5) exactly, and a point between pixels
+    xyz = torch.tensor([[[5 * 0.8, -4.0 + 2 * 0.8, 0.0], [0.8 * 2.25, -4.0 + 0.8 * 3.5, 1.0]]]).repeat(2, 1, 1)
+    out = bev_bilinear_sample(features, xyz, pcr, voxel, stride)  # (B, Q, C)
+    torch.testing.assert_close(out[:, 0], features[:, :, 2, 5])
+    manual = (features[:, :, 3, 2] * 0.75 * 0.5 + features[:, :, 3, 3] * 0.25 * 0.5
+              + features[:, :, 4, 2] * 0.75 * 0.5 + features[:, :, 4, 3] * 0.25 * 0.5)
+    torch.testing.assert_close(out[:, 1], manual)
+    # outside the map: clamped to the border pixel
+    far = torch.tensor([[[100.0, 100.0, 0.0]]]).repeat(2, 1, 1)
+    torch.testing.assert_close(bev_bilinear_sample(features, far, pcr, voxel, stride)[:, 0], features[:, :, 5, 7])
+
+
+def test_bev_sampling_equals_grid_sample_align_corners_border():
+    torch.manual_seed(1)
+    features = torch.randn(2, 5, 9, 11, dtype=torch.float64)
+    pcr, voxel, stride = [-4.4, -3.6, -3.0, 4.4, 3.6, 1.0], [0.1, 0.1, 0.2], 8.0
+    xyz = torch.rand(2, 50, 3, dtype=torch.float64) * 12 - 6  # some points outside the map
+    u = (xyz[..., 0] - pcr[0]) / voxel[0] / stride
+    v = (xyz[..., 1] - pcr[1]) / voxel[1] / stride
+    grid = torch.stack([2 * u / (11 - 1) - 1, 2 * v / (9 - 1) - 1], dim=-1)[:, :, None]
+    expected = torch.nn.functional.grid_sample(features, grid, mode="bilinear", padding_mode="border",
+                                               align_corners=True)[..., 0].transpose(1, 2)
+    torch.testing.assert_close(bev_bilinear_sample(features, xyz, pcr, voxel, stride), expected)
+
+
+def test_point_feature_interpolation_hits_backbone_points():
+    coords = torch.tensor([[0, 0.0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [1, 5, 5, 5], [1, 6, 5, 5], [1, 5, 6, 5]])
+    feats = torch.arange(12, dtype=torch.float32).reshape(6, 2)
+    xyz = torch.tensor([[[1.0, 0, 0]], [[5.0, 5, 5]]])
+    out = point_feature_interpolate(coords, feats, xyz)
+    torch.testing.assert_close(out[0, 0], feats[1], atol=1e-5, rtol=0)
+    torch.testing.assert_close(out[1, 0], feats[3], atol=1e-5, rtol=0)
+
+
+# ----------------------------------------------------------------------------------------------- model
+@pytest.fixture(scope="module")
+def tiny_batch(kitti_root):
+    torch.manual_seed(0)
+    np.random.seed(0)
+    cfg = load_cfg(TINY)
+    dataset, loader = make_dataset(cfg.DATA_CONFIG, kitti_root, cfg.CLASS_NAMES, training=True)
+    return cfg, dataset, next(iter(loader))
+
+
+def _copy(batch: dict) -> dict:
+    out = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in batch.items()}
+    return load_data_to_device(out, "cpu")
+
+
+def test_backbone_keys_are_those_of_the_fine_tuning_detector(tiny_batch):
+    cfg, dataset, _ = tiny_batch
+    model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), dataset)
+    ft_cfg = load_cfg(ROOT_DIR / "cfgs" / "kitti_models" / "second_tiny.yaml")
+    finetune = build_network(ft_cfg.MODEL, len(ft_cfg.CLASS_NAMES), dataset)
+    ours = {k: v.shape for k, v in model.state_dict().items() if k.startswith(BACKBONE_MODULES)}
+    theirs = {k: v.shape for k, v in finetune.state_dict().items() if k.startswith(BACKBONE_MODULES)}
+    assert ours == theirs and len(ours) > 50
+    others = {k.split(".")[0] for k in model.state_dict() if not k.startswith(BACKBONE_MODULES)}
+    assert others == {"global_step", "trail_input", "trail_mae", "trail_head"}
+    assert model.has_predictions is False
+
+
+def test_pretraining_steps_lower_the_loss(tiny_batch):
+    cfg, dataset, batch = tiny_batch
+    torch.manual_seed(0)
+    model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), dataset)
+    model.train()
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(4):
+        ret, tb_dict, disp_dict = model(_copy(batch))
+        optimizer.zero_grad()
+        ret["loss"].backward()
+        optimizer.step()
+        losses.append(ret["loss"].item())
+    assert set(tb_dict) >= {"loss_ipd", "loss_ics", "ipd_acc", "loss_ds"} and disp_dict == {}
+    assert all(np.isfinite(losses))
+    assert losses[-1] < 0.8 * losses[0] and losses[-1] < losses[-2], losses
+    assert tb_dict["trail_valid_neighbours"] > 1.0  # balls hold more than their centre
+
+
+@pytest.mark.parametrize("overrides", [
+    {"DESCRIPTOR": {"ENABLED": False}},  # ProposalContrast-style baseline
+    {"MAE": {"NUM_HEADS": 1, "NUM_LAYERS": 1, "D_MODEL": 64}},  # multi-head off
+    {"DESCRIPTOR": {"RING_RESTRICTED": True, "LEXSORT": False, "CENTER_ROW": "first", "NORMALIZE": "radius"}},
+])
+def test_cfg_variants_run(tiny_batch, overrides):
+    cfg, dataset, batch = tiny_batch
+    model_cfg = copy.deepcopy(cfg.MODEL)
+    for block, values in overrides.items():
+        model_cfg.TRAIL[block].update(values)
+    model = build_network(model_cfg, len(cfg.CLASS_NAMES), dataset)
+    model.eval()
+    with torch.no_grad():
+        ret, tb_dict, _ = model(_copy(batch))
+    assert torch.isfinite(ret["loss"])
+    if not model.trail_cfg.use_trail:
+        assert isinstance(model.trail_input, torch.nn.Linear) and model.trail_input.in_features == 256  # no TraIL
+
+
+def test_bad_trail_cfg_is_a_one_line_error(tiny_batch):
+    cfg, dataset, _ = tiny_batch
+    model_cfg = copy.deepcopy(cfg.MODEL)
+    model_cfg.TRAIL.DESCRIPTOR.RESIZE = [8, 7]
+    with pytest.raises(ConfigError, match="RESIZE: expected \\[NSAMPLE, width\\]"):
+        build_network(model_cfg, 3, dataset)
+    model_cfg = copy.deepcopy(cfg.MODEL)
+    model_cfg.DENSE_HEAD = EasyDict({"NAME": "AnchorHeadSingle"})
+    with pytest.raises(ConfigError, match="MODEL.DENSE_HEAD: TrailPretrain builds only the backbone"):
+        build_network(model_cfg, 3, dataset)
+
+
+def test_point_backbone_variant_runs(kitti_root):
+    """PointRCNN's PointNet2MSG as the backbone: features at centres / neighbours by 3-NN interpolation."""
+    cfg = load_cfg(ROOT_DIR / "cfgs" / "trail_models" / "pointrcnn_kitti.yaml")
+    tiny = load_cfg(TINY)
+    cfg.DATA_CONFIG.POINT_CLOUD_RANGE = tiny.DATA_CONFIG.POINT_CLOUD_RANGE
+    cfg.DATA_CONFIG.DATA_PROCESSOR[1].NUM_POINTS = EasyDict({"train": 4096, "test": 4096})
+    cfg.DATA_CONFIG.TRAIL_VIEWS = tiny.DATA_CONFIG.TRAIL_VIEWS
+    cfg.MODEL.BACKBONE_3D.SA_CONFIG.NPOINTS = [1024, 256, 64, 16]
+    cfg.MODEL.TRAIL = tiny.MODEL.TRAIL
+    dataset, loader = make_dataset(cfg.DATA_CONFIG, kitti_root, cfg.CLASS_NAMES, training=True)
+    torch.manual_seed(0)
+    model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), dataset)
+    assert not model.uses_bev and model.backbone_2d is None
+    ret, tb_dict, _ = model(_copy(next(iter(loader))))
+    ret["loss"].backward()
+    assert torch.isfinite(ret["loss"]) and tb_dict["trail_valid_neighbours"] > 1.0
+    assert model.backbone_3d.SA_modules[0].mlps[0][0].weight.grad is not None

@@ -1,0 +1,113 @@
+"""Transfer of a TrailPretrain checkpoint into the fine-tuning detectors (SECOND, CenterPoint, PV-RCNN, PointRCNN):
+every backbone key is taken, heads keep their initialisation, Waymo -> KITTI takes the first input channels."""
+import copy
+import logging
+
+import pytest
+import torch
+from easydict import EasyDict
+
+from pcdet_trail.datasets.dataset import ROOT_DIR
+from pcdet_trail.models import build_network
+from pcdet_trail.models.detectors import __all__ as detectors
+from pcdet_trail.trail.transfer import adapt_pretrained_state
+from pcdet_trail.utils.checkpoint import checkpoint_state, save_checkpoint
+from trail_helpers import (BACKBONE_BLOCKS, BACKBONE_MODULES, LOGGER, TINY, kitti_root, load_cfg,  # noqa: F401
+                           make_dataset, waymo_root)
+
+
+# ----------------------------------------------------------------------------------------------- transfer
+def _pretrain_model(finetune_cfg: EasyDict, dataset, seed: int = 1):
+    """TrailPretrain with the backbone blocks of a fine-tuning cfg; every tensor offset so loads are visible."""
+    model_cfg = EasyDict({"NAME": "TrailPretrain", "TRAIL": copy.deepcopy(load_cfg(TINY).MODEL.TRAIL)})
+    for block in BACKBONE_BLOCKS:
+        if block in finetune_cfg.MODEL:
+            model_cfg[block] = copy.deepcopy(finetune_cfg.MODEL[block])
+    model = build_network(model_cfg, len(finetune_cfg.CLASS_NAMES), dataset)
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for value in model.state_dict().values():
+            if value.is_floating_point():
+                value.add_(torch.rand(value.shape, generator=gen) + 0.5)
+    return model
+
+
+def _transfer(tmp_path, caplog, finetune_cfg: EasyDict, pre_dataset, ft_dataset):
+    pretrained = _pretrain_model(finetune_cfg, pre_dataset)
+    path = save_checkpoint(checkpoint_state(pretrained, epoch=1, it=1), tmp_path / "trail")
+    finetune = build_network(finetune_cfg.MODEL, len(finetune_cfg.CLASS_NAMES), ft_dataset)
+    before = {k: v.clone() for k, v in finetune.state_dict().items()}
+    project = logging.getLogger("pcdet_trail")  # the transfer rule logs there
+    saved_level = project.level
+    project.addHandler(caplog.handler)
+    project.setLevel(logging.INFO)
+    try:
+        with caplog.at_level(logging.INFO, logger="tests.trail"):
+            finetune.load_params_from_file(path, logger=LOGGER, to_cpu=True)
+    finally:
+        project.removeHandler(caplog.handler)
+        project.setLevel(saved_level)
+    after, disk = finetune.state_dict(), pretrained.state_dict()
+    backbone = [k for k in after if k.startswith(BACKBONE_MODULES)]
+    assert backbone
+    return before, after, disk, backbone
+
+
+@pytest.mark.parametrize("cfg_name,data", [
+    ("kitti_models/second_tiny.yaml", "kitti"),
+    ("waymo_models/centerpoint_tiny.yaml", "waymo"),
+    ("kitti_models/pv_rcnn.yaml", "kitti"),
+    ("kitti_models/pointrcnn.yaml", "kitti"),
+])
+def test_pretrained_backbone_loads_into_fine_tuning_detectors(tmp_path, caplog, kitti_root, waymo_root, cfg_name, data):
+    finetune_cfg = load_cfg(ROOT_DIR / "cfgs" / cfg_name)
+    if finetune_cfg.MODEL.NAME not in detectors:
+        pytest.skip(f"{finetune_cfg.MODEL.NAME} is not registered")
+    root = kitti_root if data == "kitti" else waymo_root
+    dataset, _ = make_dataset(finetune_cfg.DATA_CONFIG, root, finetune_cfg.CLASS_NAMES, training=False)
+    before, after, disk, backbone = _transfer(tmp_path, caplog, finetune_cfg, dataset, dataset)
+    for key in backbone:  # every backbone tensor comes from the pre-training checkpoint
+        torch.testing.assert_close(after[key], disk[key].to(after[key].dtype), msg=key)
+    for key in after:  # heads (and PV-RCNN's PFE) keep their initialisation
+        if not key.startswith(BACKBONE_MODULES) and key != "global_step":
+            torch.testing.assert_close(after[key], before[key], msg=key)
+    assert f"loaded {len(backbone) + 1}/{len(after)}" in caplog.text  # + global_step
+    assert "skipped (not in the model: trail_head, trail_input, trail_mae)" in caplog.text
+
+
+@pytest.mark.parametrize("cfg_name,input_keys", [
+    ("kitti_models/second_tiny.yaml", ["backbone_3d.conv_input.0.weight"]),
+    # PointNet++: both MSG branches of the first SA layer ([dx, dy, dz, features]) and the last FP layer
+    # ([interpolated, raw features]) read the raw point features
+    ("kitti_models/pointrcnn.yaml", ["backbone_3d.SA_modules.0.mlps.0.0.weight", "backbone_3d.SA_modules.0.mlps.1.0.weight",
+                                     "backbone_3d.FP_modules.0.mlp.0.weight"]),
+])
+def test_waymo_to_kitti_takes_the_first_input_channels(tmp_path, caplog, kitti_root, waymo_root, cfg_name, input_keys):
+    finetune_cfg = load_cfg(ROOT_DIR / "cfgs" / cfg_name)
+    if finetune_cfg.MODEL.NAME not in detectors:
+        pytest.skip(f"{finetune_cfg.MODEL.NAME} is not registered")
+    waymo_cfg = copy.deepcopy(load_cfg(ROOT_DIR / "cfgs" / "trail_models" / "second_waymo.yaml").DATA_CONFIG)
+    waymo_cfg.DATA_PROCESSOR = copy.deepcopy(finetune_cfg.DATA_CONFIG.DATA_PROCESSOR)
+    waymo_cfg.POINT_CLOUD_RANGE = finetune_cfg.DATA_CONFIG.POINT_CLOUD_RANGE
+    pre_dataset, _ = make_dataset(waymo_cfg, waymo_root, ["Vehicle", "Pedestrian", "Cyclist"], training=False)
+    ft_dataset, _ = make_dataset(finetune_cfg.DATA_CONFIG, kitti_root, finetune_cfg.CLASS_NAMES, training=False)
+    assert pre_dataset.point_feature_encoder.num_point_features == 5
+    _, after, disk, backbone = _transfer(tmp_path, caplog, finetune_cfg, pre_dataset, ft_dataset)
+    for key in input_keys:  # 5 -> 4 point features: the first input channels (x, y, z, intensity) are taken
+        in_axis = 4 if disk[key].dim() == 5 else 1
+        assert disk[key].shape[in_axis] == after[key].shape[in_axis] + 1
+        torch.testing.assert_close(after[key], disk[key].narrow(in_axis, 0, after[key].shape[in_axis]))
+        assert f"Pre-trained {key}: first" in caplog.text
+    for key in backbone:
+        if key not in input_keys:
+            torch.testing.assert_close(after[key], disk[key].to(after[key].dtype), msg=key)
+    assert f"{len(input_keys)} adapted (input channels), 0 skipped (shape mismatch)" in caplog.text
+
+
+def test_transfer_report_names_shape_mismatches():
+    disk = {"a.weight": torch.zeros(4, 5), "b.weight": torch.zeros(3, 3), "c.bias": torch.zeros(2), "trail_x": torch.ones(1)}
+    model = {"a.weight": torch.zeros(4, 4), "b.weight": torch.zeros(2, 3), "c.bias": torch.zeros(2)}
+    out, report = adapt_pretrained_state(disk, model)
+    assert report == {"taken": ["c.bias"], "adapted": ["a.weight"], "not_in_model": ["trail_x"],
+                      "shape_mismatch": ["b.weight"]}
+    assert out["a.weight"].shape == (4, 4) and out["b.weight"].shape == (3, 3)
