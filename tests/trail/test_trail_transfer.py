@@ -61,8 +61,7 @@ def _transfer(tmp_path, caplog, finetune_cfg: EasyDict, pre_dataset, ft_dataset)
 ])
 def test_pretrained_backbone_loads_into_fine_tuning_detectors(tmp_path, caplog, kitti_root, waymo_root, cfg_name, data):
     finetune_cfg = load_cfg(ROOT_DIR / "cfgs" / cfg_name)
-    if finetune_cfg.MODEL.NAME not in detectors:
-        pytest.skip(f"{finetune_cfg.MODEL.NAME} is not registered")
+    assert finetune_cfg.MODEL.NAME in detectors, f"{finetune_cfg.MODEL.NAME} is not registered"
     root = kitti_root if data == "kitti" else waymo_root
     dataset, _ = make_dataset(finetune_cfg.DATA_CONFIG, root, finetune_cfg.CLASS_NAMES, training=False)
     before, after, disk, backbone = _transfer(tmp_path, caplog, finetune_cfg, dataset, dataset)
@@ -84,8 +83,7 @@ def test_pretrained_backbone_loads_into_fine_tuning_detectors(tmp_path, caplog, 
 ])
 def test_waymo_to_kitti_takes_the_first_input_channels(tmp_path, caplog, kitti_root, waymo_root, cfg_name, input_keys):
     finetune_cfg = load_cfg(ROOT_DIR / "cfgs" / cfg_name)
-    if finetune_cfg.MODEL.NAME not in detectors:
-        pytest.skip(f"{finetune_cfg.MODEL.NAME} is not registered")
+    assert finetune_cfg.MODEL.NAME in detectors, f"{finetune_cfg.MODEL.NAME} is not registered"
     waymo_cfg = copy.deepcopy(load_cfg(ROOT_DIR / "cfgs" / "trail_models" / "second_waymo.yaml").DATA_CONFIG)
     waymo_cfg.DATA_PROCESSOR = copy.deepcopy(finetune_cfg.DATA_CONFIG.DATA_PROCESSOR)
     waymo_cfg.POINT_CLOUD_RANGE = finetune_cfg.DATA_CONFIG.POINT_CLOUD_RANGE
