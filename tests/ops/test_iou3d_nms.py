@@ -323,3 +323,23 @@ def test_nms_with_mixed_box_sizes_matches_device_path():
     for thresh in (0.0, 0.3):
         keep, _ = iou_utils.nms_gpu(boxes_t, scores, thresh)
         assert keep.tolist() == greedy_nms_reference(boxes_t.double().numpy(), scores.double().numpy(), thresh)
+
+
+@pytest.mark.parametrize("exact", [True, False])
+def test_nms_max_keep_is_the_full_keep_lists_prefix(exact):
+    """max_keep stops the scan early: the same first rows as the full list, on the kernel and device paths."""
+    iou_utils.use_exact_overlap(exact)
+    rng = np.random.default_rng(11)
+    boxes = torch.from_numpy(clustered_boxes(rng, 12, 10)).float()
+    scores = torch.from_numpy(rng.uniform(0, 1, len(boxes))).float()
+    order = torch.sort(scores, descending=True, stable=True).indices
+    for fn, device_keep in ((iou_utils.nms_gpu, iou_utils.rotated_nms_keep_device),
+                            (iou_utils.nms_normal_gpu, iou_utils._axis_aligned_nms_keep_device)):
+        full, _ = fn(boxes, scores, 0.3)
+        assert 5 < len(full) < len(boxes)
+        for max_keep in (1, 5, len(full), len(full) + 3):
+            keep, _ = fn(boxes, scores, 0.3, max_keep=max_keep)
+            assert keep.tolist() == full[:max_keep].tolist()
+            on_device = device_keep(boxes[order], 0.3, exact, max_keep)
+            assert order[on_device].tolist() == full[:max_keep].tolist()
+        assert fn(boxes, scores, 0.3, max_keep=0)[0].numel() == 0

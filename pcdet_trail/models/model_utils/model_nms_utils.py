@@ -27,7 +27,8 @@ def _topk_then_nms(box_scores: torch.Tensor, box_preds: torch.Tensor, nms_config
         return torch.zeros(0, dtype=torch.long, device=box_scores.device)
     box_scores_nms, indices = torch.topk(box_scores, k=min(nms_config.NMS_PRE_MAXSIZE, box_scores.shape[0]))
     keep_idx, _ = _nms_function(nms_config.NMS_TYPE)(
-        box_preds[indices][:, 0:7], box_scores_nms, nms_config.NMS_THRESH, **nms_config
+        box_preds[indices][:, 0:7], box_scores_nms, nms_config.NMS_THRESH,
+        max_keep=nms_config.NMS_POST_MAXSIZE, **nms_config
     )
     return indices[keep_idx[:nms_config.NMS_POST_MAXSIZE]]
 
@@ -87,7 +88,8 @@ def class_specific_nms(box_scores: torch.Tensor, box_preds: torch.Tensor, box_la
         if curr_idx.numel() == 0:
             continue
         keep_idx, _ = nms_fn(box_preds[curr_mask][:, 0:7], box_scores[curr_mask], thresh=nms_config.NMS_THRESH[k],
-                             pre_maxsize=nms_config.NMS_PRE_MAXSIZE[k])
+                             pre_maxsize=nms_config.NMS_PRE_MAXSIZE[k],
+                             max_keep=nms_config.NMS_POST_MAXSIZE[k])
         selected.append(curr_idx[keep_idx[:nms_config.NMS_POST_MAXSIZE[k]]])
     selected = torch.cat(selected) if selected else torch.zeros(0, dtype=torch.long, device=box_scores.device)
     return selected, box_scores[selected]

@@ -216,7 +216,7 @@ def _suppress_from(i: int, thresh: float, boxes: np.ndarray, radius: np.ndarray,
 
 
 @njit(cache=True)
-def nms_rotated_sorted(boxes: np.ndarray, thresh: float) -> np.ndarray:
+def nms_rotated_sorted(boxes: np.ndarray, thresh: float, max_keep: int = -1) -> np.ndarray:
     """Greedy rotated-BEV NMS over boxes (N, 7) already sorted by descending score.
 
     A box is dropped when its BEV IoU with an earlier kept box is > thresh (OpenPCDet's rule).
@@ -238,12 +238,14 @@ def nms_rotated_sorted(boxes: np.ndarray, thresh: float) -> np.ndarray:
         if not removed[i]:
             keep[num_keep] = i
             num_keep += 1
+            if num_keep == max_keep:  # the first max_keep kept boxes depend only on earlier boxes
+                break
             _suppress_from(i, thresh, boxes, radius, corners, bounds, removed, grid, buf_in, buf_out)
     return keep[:num_keep]
 
 
 @njit(cache=True)
-def nms_axis_aligned_sorted(boxes: np.ndarray, thresh, consts: np.ndarray) -> np.ndarray:
+def nms_axis_aligned_sorted(boxes: np.ndarray, thresh, consts: np.ndarray, max_keep: int = -1) -> np.ndarray:
     """Greedy NMS with axis-aligned BEV IoU (heading ignored) over boxes (N, 7) sorted by score.
 
     OpenPCDet's `iou_normal` in the boxes' dtype (float32 for its kernel); consts = [0.5, EPS] in that
@@ -260,6 +262,8 @@ def nms_axis_aligned_sorted(boxes: np.ndarray, thresh, consts: np.ndarray) -> np
             continue
         keep[num_keep] = i
         num_keep += 1
+        if num_keep == max_keep:  # the first max_keep kept boxes depend only on earlier boxes
+            break
         ax0, ax1 = boxes[i, 0] - boxes[i, 3] * half, boxes[i, 0] + boxes[i, 3] * half
         ay0, ay1 = boxes[i, 1] - boxes[i, 4] * half, boxes[i, 1] + boxes[i, 4] * half
         area_i = boxes[i, 3] * boxes[i, 4]
@@ -275,7 +279,7 @@ def nms_axis_aligned_sorted(boxes: np.ndarray, thresh, consts: np.ndarray) -> np
 
 
 @njit(cache=True)
-def greedy_scan_suppression(over_thresh: np.ndarray) -> np.ndarray:
+def greedy_scan_suppression(over_thresh: np.ndarray, max_keep: int = -1) -> np.ndarray:
     """Greedy keep list from a precomputed (N, N) bool matrix `IoU > thresh` of score-sorted boxes.
 
     This is the host-side scan of OpenPCDet's CUDA NMS; the CUDA path computes the matrix on the GPU.
@@ -289,6 +293,8 @@ def greedy_scan_suppression(over_thresh: np.ndarray) -> np.ndarray:
             continue
         keep[num_keep] = i
         num_keep += 1
+        if num_keep == max_keep:  # the first max_keep kept boxes depend only on earlier boxes
+            break
         for j in range(i + 1, n):
             if over_thresh[i, j]:
                 removed[j] = True
@@ -447,7 +453,7 @@ def _kernel_suppress_from(i: int, thresh, boxes: np.ndarray, table: np.ndarray, 
 
 
 @njit(cache=True)
-def kernel_nms_sorted(boxes: np.ndarray, table: np.ndarray, thresh) -> np.ndarray:
+def kernel_nms_sorted(boxes: np.ndarray, table: np.ndarray, thresh, max_keep: int = -1) -> np.ndarray:
     """Greedy rotated NMS with OpenPCDet's float32 BEV IoU over boxes (N, 7) float32 sorted by score.
 
     thresh is a float32 scalar; box j is dropped when IoU(kept box i, j) > thresh with i ranked first,
@@ -477,5 +483,7 @@ def kernel_nms_sorted(boxes: np.ndarray, table: np.ndarray, thresh) -> np.ndarra
         if not removed[i]:
             keep[num_keep] = i
             num_keep += 1
+            if num_keep == max_keep:  # the first max_keep kept boxes depend only on earlier boxes
+                break
             _kernel_suppress_from(i, thresh, boxes, table, bounds, removed, grid, pts, keys)
     return keep[:num_keep]

@@ -205,16 +205,19 @@ def _score_order(boxes: torch.Tensor, scores: torch.Tensor, pre_maxsize: Optiona
     return order[:pre_maxsize] if pre_maxsize is not None else order
 
 
-def greedy_scan(over_thresh: np.ndarray) -> np.ndarray:
+def greedy_scan(over_thresh: np.ndarray, max_keep: int = -1) -> np.ndarray:
     """Keep list (K,) int64 from the (N, N) bool matrix `IoU > thresh` of score-sorted boxes: the host-side
-    scan of OpenPCDet's NMS (numba loop, or one numpy row operation per kept box without numba)."""
+    scan of OpenPCDet's NMS (numba loop, or one numpy row operation per kept box without numba).
+    max_keep > 0 stops after that many kept boxes (the same first max_keep as a full scan)."""
     if _numba.AVAILABLE:
-        return _cpu_kernels.greedy_scan_suppression(over_thresh)
+        return _cpu_kernels.greedy_scan_suppression(over_thresh, max_keep)
     removed = np.zeros(over_thresh.shape[0], dtype=bool)
     keep = []
     for i in range(over_thresh.shape[0]):
         if not removed[i]:
             keep.append(i)
+            if len(keep) == max_keep:
+                break
             removed[i + 1:] |= over_thresh[i, i + 1:]
     return np.asarray(keep, dtype=np.int64)
 
@@ -227,7 +230,8 @@ def _threshold_matrix(num: int, thresh: float, iou_rows, exact: bool, device: to
     return torch.cat(rows).numpy() if rows else np.zeros((0, 0), dtype=bool)
 
 
-def rotated_nms_keep_device(boxes_sorted: torch.Tensor, thresh: float, exact: bool = False) -> torch.Tensor:
+def rotated_nms_keep_device(boxes_sorted: torch.Tensor, thresh: float, exact: bool = False,
+                            max_keep: int = -1) -> torch.Tensor:
     """Keep indices (K,) of score-sorted boxes (N, 7+) by rotated BEV NMS, the way the CUDA path does it.
 
     The `IoU > thresh` matrix is built with torch on the boxes' device (in row blocks, the higher-ranked
@@ -236,17 +240,18 @@ def rotated_nms_keep_device(boxes_sorted: torch.Tensor, thresh: float, exact: bo
     """
     if not exact:
         over = kernel_overlap.nms_over_thresh(boxes_sorted, thresh, _NMS_ROW_CHUNK).cpu().numpy()
-        return torch.from_numpy(greedy_scan(over)).to(boxes_sorted.device)
+        return torch.from_numpy(greedy_scan(over, max_keep)).to(boxes_sorted.device)
     boxes = boxes_sorted.double()
 
     def iou_rows(start: int, stop: int) -> torch.Tensor:
         return pair_values_torch(boxes[start:stop], boxes, IOU_BEV, False, exact=True)
 
     over = _threshold_matrix(boxes.shape[0], thresh, iou_rows, exact, boxes.device)
-    return torch.from_numpy(greedy_scan(over)).to(boxes_sorted.device)
+    return torch.from_numpy(greedy_scan(over, max_keep)).to(boxes_sorted.device)
 
 
-def _axis_aligned_nms_keep_device(boxes_sorted: torch.Tensor, thresh: float, exact: bool = False) -> torch.Tensor:
+def _axis_aligned_nms_keep_device(boxes_sorted: torch.Tensor, thresh: float, exact: bool = False,
+                                  max_keep: int = -1) -> torch.Tensor:
     """Axis-aligned counterpart of `rotated_nms_keep_device` (OpenPCDet's iou_normal, float32 unless exact)."""
     boxes = boxes_sorted.double() if exact else boxes_sorted.float()
     half = boxes[:, 3:5] / 2
@@ -260,51 +265,58 @@ def _axis_aligned_nms_keep_device(boxes_sorted: torch.Tensor, thresh: float, exa
         return inter / torch.clamp(area[start:stop, None] + area[None] - inter, min=1e-8)
 
     over = _threshold_matrix(boxes.shape[0], thresh, iou_rows, exact, boxes.device)
-    return torch.from_numpy(greedy_scan(over)).to(boxes_sorted.device)
+    return torch.from_numpy(greedy_scan(over, max_keep)).to(boxes_sorted.device)
 
 
-def _rotated_keep_cpu(boxes_sorted: torch.Tensor, thresh: float, exact: bool) -> torch.Tensor:
+def _rotated_keep_cpu(boxes_sorted: torch.Tensor, thresh: float, exact: bool, max_keep: int) -> torch.Tensor:
     if exact:
-        return torch.from_numpy(_cpu_kernels.nms_rotated_sorted(_kernel_boxes(boxes_sorted), float(thresh)))
+        return torch.from_numpy(_cpu_kernels.nms_rotated_sorted(_kernel_boxes(boxes_sorted), float(thresh), max_keep))
     boxes32 = boxes_sorted.detach()[:, :7].float().contiguous()
     table = kernel_overlap.box_table(boxes32).numpy()
-    return torch.from_numpy(_cpu_kernels.kernel_nms_sorted(boxes32.numpy(), table, np.float32(thresh)))
+    return torch.from_numpy(_cpu_kernels.kernel_nms_sorted(boxes32.numpy(), table, np.float32(thresh), max_keep))
 
 
-def _axis_aligned_keep_cpu(boxes_sorted: torch.Tensor, thresh: float, exact: bool) -> torch.Tensor:
+def _axis_aligned_keep_cpu(boxes_sorted: torch.Tensor, thresh: float, exact: bool, max_keep: int) -> torch.Tensor:
     dtype = np.float64 if exact else np.float32
     boxes = np.ascontiguousarray(boxes_sorted.detach()[:, :7].cpu().numpy(), dtype=dtype)
-    return torch.from_numpy(_cpu_kernels.nms_axis_aligned_sorted(boxes, dtype(thresh), np.array([0.5, 1e-8], dtype)))
+    return torch.from_numpy(_cpu_kernels.nms_axis_aligned_sorted(boxes, dtype(thresh), np.array([0.5, 1e-8], dtype), max_keep))
 
 
 def _greedy_nms(boxes: torch.Tensor, scores: torch.Tensor, thresh: float, pre_maxsize: Optional[int],
-                device_keep, cpu_keep, exact: bool) -> torch.Tensor:
+                device_keep, cpu_keep, exact: bool, max_keep: Optional[int] = None) -> torch.Tensor:
     """Sort by score, run the CPU kernel or the device path on the sorted boxes, map back to input rows."""
     order = _score_order(boxes, scores, pre_maxsize)
+    if max_keep is not None and max_keep <= 0:
+        return order[:0]
     boxes_sorted = boxes[order]
+    limit = -1 if max_keep is None else int(max_keep)
     if _numba.use_kernels(boxes.device):
-        keep = cpu_keep(boxes_sorted, thresh, exact)
+        keep = cpu_keep(boxes_sorted, thresh, exact, limit)
     else:
-        keep = device_keep(boxes_sorted, thresh, exact)
+        keep = device_keep(boxes_sorted, thresh, exact, limit)
     return order[keep].contiguous()
 
 
 def nms_gpu(boxes: torch.Tensor, scores: torch.Tensor, thresh: float,
-            pre_maxsize: Optional[int] = None, exact: Optional[bool] = None, **kwargs) -> Tuple[torch.Tensor, None]:
+            pre_maxsize: Optional[int] = None, exact: Optional[bool] = None, max_keep: Optional[int] = None,
+            **kwargs) -> Tuple[torch.Tensor, None]:
     """Rotated BEV NMS: (keep, None), keep (K,) long indices into `boxes` in descending score order.
 
     A box is suppressed by a kept, higher-scored box when their BEV IoU is > thresh (OpenPCDet's float32
-    kernel IoU by default, exact clipping with exact=True).
+    kernel IoU by default, exact clipping with exact=True). max_keep (not in OpenPCDet) stops the greedy scan
+    once that many boxes are kept: the result is the full keep list's first max_keep rows, found without
+    testing the rest (OpenPCDet's callers cut the list to NMS_POST_MAXSIZE anyway).
     """
     return _greedy_nms(boxes, scores, thresh, pre_maxsize, rotated_nms_keep_device, _rotated_keep_cpu,
-                       _resolve(exact)), None
+                       _resolve(exact), max_keep), None
 
 
 def nms_normal_gpu(boxes: torch.Tensor, scores: torch.Tensor, thresh: float,
-                   exact: Optional[bool] = None, **kwargs) -> Tuple[torch.Tensor, None]:
+                   exact: Optional[bool] = None, max_keep: Optional[int] = None,
+                   **kwargs) -> Tuple[torch.Tensor, None]:
     """Axis-aligned BEV NMS (heading ignored): (keep, None) with keep in descending score order.
 
     OpenPCDet's iou_normal in float32 (float64 with exact=True); suppression when IoU > thresh.
     """
     return _greedy_nms(boxes, scores, thresh, None, _axis_aligned_nms_keep_device, _axis_aligned_keep_cpu,
-                       _resolve(exact)), None
+                       _resolve(exact), max_keep), None
