@@ -1,6 +1,11 @@
 """SECOND speed on one KITTI-size frame: pcdet-trail against OpenPCDet's VoxelBackBone8x on real spconv.
 
     python benchmarks/bench_second.py [--threads 2] [--repeats 7] [--points 20000] [--device cpu|cuda]
+                                      [--bf16 auto|force|off] [--no-fuse-row]
+
+Columns: ours in float32, ours under `--use_amp`'s autocast (bf16 on the CPU, only where the CPU has
+AMX / AVX512-BF16, or with `--bf16 force`, then headed "emulated"; fp16 on CUDA), OpenPCDet+spconv in
+float32, and the ratios to the reference. Wall-clock medians, and process CPU time (all threads) in brackets.
 
 The reference is OpenPCDet's VoxelBackBone8x layer list (`pcdet/models/backbones_3d/spconv_backbone.py`)
 rebuilt here from
@@ -201,9 +206,12 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize()
 
 
-def time_pair(fns: List[Optional[Callable[[], None]]], repeats: int, device: torch.device) -> List[Optional[float]]:
-    """Median ms of each callable (None stays None), warmed up once, run interleaved."""
+def time_pair(fns: List[Optional[Callable[[], None]]], repeats: int, device: torch.device,
+              cpu_times: Optional[List[Optional[float]]] = None) -> List[Optional[float]]:
+    """Median wall ms of each callable (None stays None), warmed up once, run interleaved; the median process
+    CPU ms (summed over threads) go to `cpu_times` when given."""
     samples: List[List[float]] = [[] for _ in fns]
+    cpu_samples: List[List[float]] = [[] for _ in fns]
     for fn in fns:
         if fn is not None:
             fn()
@@ -212,11 +220,27 @@ def time_pair(fns: List[Optional[Callable[[], None]]], repeats: int, device: tor
             if fn is None:
                 continue
             _sync(device)
-            start = time.perf_counter()
+            start, cpu_start = time.perf_counter(), time.process_time()
             fn()
             _sync(device)
             samples[i].append((time.perf_counter() - start) * 1e3)
-    return [statistics.median(s) if s else None for s in samples]
+            cpu_samples[i].append((time.process_time() - cpu_start) * 1e3)
+    if cpu_times is not None:
+        cpu_times[:] = [statistics.median(s) if s else None for s in cpu_samples]
+    medians = [statistics.median(s) if s else None for s in samples]
+    print("  measured: " + ", ".join('-' if m is None else f"{m:.0f} ms" for m in medians), flush=True)
+    return medians
+
+
+def amp_wrapped(fn: Optional[Callable[[], None]], autocast: Callable[[], object]) -> Optional[Callable[[], None]]:
+    """`fn` run inside the context `autocast()` returns (None stays None)."""
+    if fn is None:
+        return None
+
+    def run() -> None:
+        with autocast():
+            fn()
+    return run
 
 
 def _clone(batch: dict) -> dict:
@@ -244,6 +268,16 @@ def backbone_fns(chain: dict, backbone: nn.Module, batch: dict, train: bool) -> 
         with torch.no_grad():
             run()
     return run_eval
+
+
+def amp_policy(device: torch.device, mode: str):
+    """The `--use_amp` policy for the low-precision column: None when `mode` is off or the device lacks it."""
+    from pcdet_trail.engine.amp import AmpContext
+
+    if mode == 'off':
+        return None
+    ctx = AmpContext(device, True, force_bf16=(mode == 'force'))
+    return ctx if ctx.enabled else None
 
 
 def detector_fns(model: nn.Module, batch: dict, train: bool) -> Callable[[], None]:
@@ -307,6 +341,10 @@ def main() -> int:
     parser.add_argument('--device', default='cpu', choices=['cpu', 'cuda'])
     parser.add_argument('--no-reference', action='store_true', help='time ours only')
     parser.add_argument('--no-detector', action='store_true', help='time the 3D backbone only')
+    parser.add_argument('--bf16', default='auto', choices=['auto', 'force', 'off'],
+                        help="low-precision column: auto (CPUs with AMX / AVX512-BF16, CUDA fp16), force "
+                             "(emulated bf16 on any CPU), off")
+    parser.add_argument('--no-fuse-row', action='store_true', help='skip the Conv+BN-folded eval row')
     args = parser.parse_args()
 
     from easydict import EasyDict
@@ -340,32 +378,67 @@ def main() -> int:
           f"{len(batches['train']['voxels'])} voxels (train cap); grid {grid.tolist()}; device {device}; "
           f"{args.threads} threads; torch {torch.__version__}; median of {args.repeats}; "
           f"load average before timing {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    amp = amp_policy(device, args.bf16)
+    if amp is not None:
+        print(amp.policy.reason)
+    low_name = 'n/a' if amp is None else ('fp16' if amp.dtype == torch.float16 else
+                                          'bf16 emulated' if amp.policy.emulated else 'bf16')
+    whole_autocast = (lambda: torch.autocast(device.type, dtype=amp.dtype)) if amp is not None else None
     rows = []
     for label, mode, train in (('backbone_3d forward', 'test', False), ('backbone_3d forward+backward', 'train', True)):
         fns = [backbone_fns(chain, ours, batches[mode], train),
+               amp_wrapped(backbone_fns(chain, ours, batches[mode], train), whole_autocast) if amp else None,
                backbone_fns(chain, reference, batches[mode], train) if use_ref else None]
-        rows.append((label,) + tuple(time_pair(fns, args.repeats, device)))
+        cpu: List[Optional[float]] = []
+        rows.append((label, time_pair(fns, args.repeats, device, cpu), cpu))
 
     model = None if args.no_detector else build_second(cfg, device)
     if model is not None:
         model.backbone_3d.load_state_dict(ours.state_dict())
         ref_model = with_reference_backbone(model, reference) if use_ref else None
+        fused = None if args.no_fuse_row else copy.deepcopy(model).eval().fuse_for_inference()  # before any forward
+        region_autocast = (lambda: amp.autocast(model)) if amp is not None else None
         for label, mode, train in (('SECOND forward (eval, incl. NMS)', 'test', False),
                                    ('SECOND forward+backward (train)', 'train', True)):
             fns = [detector_fns(model, batches[mode], train),
+                   amp_wrapped(detector_fns(model, batches[mode], train), region_autocast) if amp else None,
                    detector_fns(ref_model, batches[mode], train) if use_ref else None]
-            rows.append((label,) + tuple(time_pair(fns, args.repeats, device)))
+            cpu = []
+            rows.append((label, time_pair(fns, args.repeats, device, cpu), cpu))
+        if fused is not None:  # Conv+BN folded (scripts/demo.py's default, test.py --fuse); eval only
+            fused_autocast = (lambda: amp.autocast(fused)) if amp is not None else None
+            fns = [detector_fns(fused, batches['test'], False),
+                   amp_wrapped(detector_fns(fused, batches['test'], False), fused_autocast) if amp else None,
+                   detector_fns(ref_model, batches['test'], False) if use_ref else None]
+            cpu = []
+            rows.append(('SECOND forward (eval, Conv+BN fused)', time_pair(fns, args.repeats, device, cpu), cpu))
     elif not args.no_detector:
         print("SECONDNet is not registered: detector rows skipped")
-
-    print(f"\n| {'case':34s} | {'pcdet-trail ms':>14s} | {'OpenPCDet+spconv ms':>19s} | {'ratio':>6s} |")
-    print(f"|{'-' * 36}|{'-' * 16}|{'-' * 21}|{'-' * 8}|")
-    for label, t_ours, t_ref in rows:
-        ref_txt = f"{t_ref:19.1f}" if t_ref is not None else f"{'n/a':>19s}"
-        ratio = f"{t_ours / t_ref:6.2f}" if t_ref is not None else f"{'':>6s}"
-        print(f"| {label:34s} | {t_ours:14.1f} | {ref_txt} | {ratio} |")
-    print("ratio = ours / reference (< 1: ours is faster)")
+    print_table(rows, low_name)
     return 0
+
+
+def _cell(ms: Optional[float], cpu_ms: Optional[float]) -> str:
+    return 'n/a' if ms is None else f"{ms:.1f} ({cpu_ms:.0f})"
+
+
+def _ratio(a: Optional[float], b: Optional[float]) -> str:
+    return '' if a is None or b is None else f"{a / b:.2f}"
+
+
+def print_table(rows: list, low_name: str) -> None:
+    """Markdown table: fp32 | low precision | reference, wall ms (process CPU ms), and the ratios."""
+    head = ['case', 'fp32 ms', f'{low_name} ms' if low_name != 'n/a' else 'bf16 ms', 'OpenPCDet+spconv fp32 ms',
+            'fp32 / ref', 'low / ref', 'low / fp32']
+    print('\n| ' + ' | '.join(head) + ' |')
+    print('|---|' + '---:|' * (len(head) - 1))
+    for label, (t32, tlow, tref), cpu in rows:
+        c32, clow, cref = (cpu + [None] * 3)[:3]
+        cells = [label, _cell(t32, c32), _cell(tlow, clow), _cell(tref, cref),
+                 _ratio(t32, tref), _ratio(tlow, tref), _ratio(tlow, t32)]
+        print('| ' + ' | '.join(cells) + ' |')
+    print("wall-clock medians in ms (process CPU ms over all threads in brackets); ratio < 1: faster. "
+          f"Low-precision column: {low_name}.")
 
 
 if __name__ == '__main__':

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from scipy.spatial.distance import cdist
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from kitti_like import kitti_like_points  # noqa: E402
 from op_timing import timed  # noqa: E402

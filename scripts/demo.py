@@ -3,6 +3,9 @@
 PNG and a self-contained interactive 3D HTML page (ground truth too for frames in a KITTI layout).
 
     python scripts/demo.py --cfg_file cfgs/kitti_models/second.yaml --ckpt second.pth --data_path points.bin
+
+Conv + BN pairs are folded for inference by default (`model.fuse_for_inference()`, same boxes to float
+rounding); `--no_fuse` runs the model as trained.
 """
 import sys
 from pathlib import Path

@@ -68,9 +68,10 @@ MODEL:
             CENTER_ROW: mean       # mean | first
         # D_MODEL null = the width of P* (C + RESIZE[1]); ATTN_CHANNELS = Q/K/V width (ProposalContrast's encoder: C/4);
         # NUM_HEADS 1: multi-head off
-        MAE: {D_MODEL: null, ATTN_CHANNELS: 128, NUM_LAYERS: 3, NUM_HEADS: 4, FFN_CHANNELS: null, DROPOUT: 0.0}
+        MAE: {D_MODEL: null, ATTN_CHANNELS: 128, NUM_LAYERS: 3, NUM_HEADS: 4, FFN_CHANNELS: null, DROPOUT: 0.0, RELATIVE_TO: input}
         HEAD: {HIDDEN: 256, EMBED: 128, NUM_PROTOTYPES: 128}
-        LOSS: {ALPHA: 1.0, BETA: 0.005, TEMPERATURE: 0.1, EPSILON: 0.03, ITERATIONS: 3}
+        LOSS: {ALPHA: 1.0, BETA: 0.005, TEMPERATURE: 0.1, EPSILON: 0.03, ITERATIONS: 3,
+               ICS_TEMPERATURE: null, IPD_FORM: code}
 
 OPTIMIZATION:
     BATCH_SIZE_PER_GPU: 4   # scenes (each gives 2 views: the backbone sees 8 clouds)

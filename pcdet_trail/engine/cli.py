@@ -3,8 +3,9 @@ and the top-level guard that turns the project's errors into one line and exit s
 
 Extras beyond OpenPCDet (all optional): `--output_dir` (experiment folder instead of
 `<ROOT_DIR>/output/<EXP_GROUP_PATH>/<TAG>/<extra_tag>`), `--device`, `--allow_numpy_scalars`
-(`--ckpt` files written by OpenPCDet itself), and the env variable PCDET_TRAIL_PLUGINS
-(comma-separated modules imported first, e.g. to register a custom detector).
+(`--ckpt` files written by OpenPCDet itself), test.py's `--use_amp` (bf16 / fp16 evaluation, see
+pcdet_trail/engine/amp.py) and `--fuse` (Conv+BN folded), demo.py's `--no_fuse`, and the env variable
+PCDET_TRAIL_PLUGINS (comma-separated modules imported first, e.g. to register a custom detector).
 PCDET_TRAIL_DEBUG=1 shows the full traceback instead of the one-line error.
 """
 from __future__ import annotations
@@ -22,6 +23,8 @@ from pcdet_trail.engine import dist as dist_utils
 from pcdet_trail.utils.errors import PcdetTrailError, UsageError
 
 PLUGINS_ENV = "PCDET_TRAIL_PLUGINS"
+AMP_HELP = ("mixed precision (also cfg OPTIMIZATION.USE_AMP): float16 + GradScaler on CUDA, bfloat16 on CPUs with "
+            "AMX / AVX512-BF16 (else float32; env PCDET_TRAIL_FORCE_BF16=1 forces bf16)")
 DEBUG_ENV = "PCDET_TRAIL_DEBUG"
 
 
@@ -63,7 +66,7 @@ def train_parser() -> argparse.ArgumentParser:
     parser.add_argument("--logger_iter_interval", type=int, default=50, help="")
     parser.add_argument("--ckpt_save_time_interval", type=int, default=300, help="in terms of seconds")
     parser.add_argument("--wo_gpu_stat", action="store_true", help="")
-    parser.add_argument("--use_amp", action="store_true", help="use mix precision training (CUDA only)")
+    parser.add_argument("--use_amp", action="store_true", help=AMP_HELP)
     parser.add_argument("--set", dest="set_cfgs", default=None, nargs=argparse.REMAINDER,
                         help="set extra config keys if needed")
     return parser
@@ -79,6 +82,9 @@ def test_parser() -> argparse.ArgumentParser:
     parser.add_argument("--ckpt_dir", type=str, default=None, help="specify a ckpt directory to be evaluated if needed")
     parser.add_argument("--save_to_file", action="store_true", default=False, help="")
     parser.add_argument("--infer_time", action="store_true", default=False, help="calculate inference latency")
+    parser.add_argument("--use_amp", action="store_true", help=AMP_HELP)
+    parser.add_argument("--fuse", action="store_true", default=False,
+                        help="fold each Conv/Linear + BatchNorm pair for inference (model.fuse_for_inference())")
     parser.add_argument("--set", dest="set_cfgs", default=None, nargs=argparse.REMAINDER,
                         help="set extra config keys if needed")
     return parser
@@ -97,6 +103,8 @@ def demo_parser() -> argparse.ArgumentParser:
     parser.add_argument("--device", type=str, default=None, help="cpu or cuda (default: cuda when available)")
     parser.add_argument("--allow_numpy_scalars", action="store_true", default=False,
                         help="accept trusted OpenPCDet checkpoints whose optimizer state holds numpy scalars")
+    parser.add_argument("--no_fuse", dest="fuse", action="store_false", default=True,
+                        help="keep Conv + BatchNorm unfolded (by default demo.py runs model.fuse_for_inference())")
     return parser
 
 

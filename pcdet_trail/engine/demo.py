@@ -122,6 +122,8 @@ def main(args: argparse.Namespace, cfg: Any) -> List[Path]:
     model.load_params_from_file(filename=args.ckpt, logger=logger, to_cpu=True,
                                 **({"allow_numpy_scalars": True} if args.allow_numpy_scalars else {}))
     model.to(device).eval()
+    if getattr(args, "fuse", True):  # --no_fuse keeps Conv + BN unfolded
+        model.fuse_for_inference()
     paths = []
     files = {f.stem: f for f in dataset.sample_file_list}
     for pred in _predict(model, dataset, device):

@@ -3,9 +3,13 @@
 In a distributed run every rank runs the model on its shard of the test set (no DDP wrapper is needed for
 inference); rank 0 gathers the per-frame annotations back in dataset order and the recall counters, then
 runs the dataset's evaluator, so the numbers equal a single-process evaluation.
+
+`args.use_amp` (test.py `--use_amp`, cfg OPTIMIZATION.USE_AMP) evaluates under the mixed-precision policy of
+pcdet_trail/engine/amp.py; `args.fuse` (test.py `--fuse`) folds Conv+BN first (`model.fuse_for_inference()`).
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import re
 import time
@@ -17,6 +21,7 @@ import tqdm
 
 from pcdet_trail.config import cfg as global_cfg
 from pcdet_trail.engine import dist as dist_utils
+from pcdet_trail.engine.amp import AmpContext, log_once
 from pcdet_trail.engine.tb_logger import create_summary_writer
 from pcdet_trail.models import load_data_to_device
 from pcdet_trail.utils.checkpoint import check_checkpoint_matches
@@ -55,8 +60,9 @@ def _model_device(model: torch.nn.Module) -> torch.device:
 
 
 def _infer_batches(cfg: Any, model: torch.nn.Module, dataloader: Any, rank: int, save_dir: Optional[Path],
-                   infer_time: bool, logger: logging.Logger) -> Tuple[List[dict], Dict[str, float]]:
-    """Run the model over this rank's batches; (det_annos, recall metric)."""
+                   infer_time: bool, logger: logging.Logger,
+                   amp: Optional[AmpContext] = None) -> Tuple[List[dict], Dict[str, float]]:
+    """Run the model over this rank's batches (under `amp`'s autocast when given); (det_annos, recall metric)."""
     dataset = dataloader.dataset
     device = _model_device(model)
     metric = new_recall_metric(cfg)
@@ -70,7 +76,7 @@ def _infer_batches(cfg: Any, model: torch.nn.Module, dataloader: Any, rank: int,
             continue
         load_data_to_device(batch_dict, device)
         start = time.time()
-        with torch.no_grad():
+        with torch.no_grad(), (amp.autocast(model) if amp is not None else contextlib.nullcontext()):
             pred_dicts, ret_dict = model(batch_dict)
         if device.type == "cuda":
             torch.cuda.synchronize(device)
@@ -121,9 +127,13 @@ def eval_one_epoch(cfg: Any, args: Any, model: torch.nn.Module, dataloader: Any,
     dataset = dataloader.dataset
     logger.info(f"*************** EPOCH {epoch_id} EVALUATION *****************")
     model.eval()
+    if getattr(args, "fuse", False) and hasattr(model, "fuse_for_inference"):
+        model.fuse_for_inference()
+    amp = AmpContext(_model_device(model), bool(getattr(args, "use_amp", False)))
+    log_once(logger, amp.policy)
     start = time.time()
     det_annos, metric = _infer_batches(cfg, model, dataloader, rank, final_output_dir if save_to_file else None,
-                                       bool(getattr(args, "infer_time", False)), logger)
+                                       bool(getattr(args, "infer_time", False)), logger, amp)
     if dist_test:
         det_annos = dist_utils.merge_results_dist(det_annos, len(dataset), key="frame_id")
         metric = dist_utils.sum_dicts_dist(metric)

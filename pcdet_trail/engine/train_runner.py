@@ -11,6 +11,7 @@ import torch
 
 from pcdet_trail.datasets import build_dataloader
 from pcdet_trail.engine import dist as dist_utils
+from pcdet_trail.engine.amp import log_once, resolve_amp
 from pcdet_trail.engine.eval_utils import repeat_eval_ckpt
 from pcdet_trail.engine.experiment import (RunContext, copy_cfg_file, experiment_dir, log_run_header, make_logger,
                                            per_process_batch_size, require_file, setup_run, timestamp)
@@ -21,9 +22,13 @@ from pcdet_trail.engine.train_utils import (TrainSettings, TrainStats, load_with
 from pcdet_trail.models import build_network, model_fn_decorator
 from pcdet_trail.utils.checkpoint import check_checkpoint_matches, check_pretrained_overlap
 from pcdet_trail.utils.common_utils import set_random_seed
+from pcdet_trail.utils.cpu_features import cap_workers, configure_threads
 
 
 def _build_data(cfg: Any, args: argparse.Namespace, ctx: RunContext, logger: logging.Logger, training: bool):
+    args.workers, note = cap_workers(args.workers)
+    if note:
+        logger.info(note)
     return build_dataloader(
         dataset_cfg=cfg.DATA_CONFIG, class_names=cfg.CLASS_NAMES, batch_size=args.batch_size,
         dist=ctx.distributed, workers=args.workers, logger=logger, training=training,
@@ -84,13 +89,16 @@ def main(args: argparse.Namespace, cfg: Any) -> Dict[str, Any]:
     ckpt_dir = output_dir / "ckpt"
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     logger = make_logger(output_dir / f"log_train_{timestamp()}.txt", ctx.rank)
+    thread_note = configure_threads()[1] if ctx.device.type == "cpu" else None
     log_run_header(logger, args, cfg, ctx, args.batch_size)
+    if thread_note:
+        logger.info(thread_note)
     if ctx.rank == 0:
         copy_cfg_file(args.cfg_file, output_dir)
         for path in remove_stale_temp_files(ckpt_dir):
             logger.info(f"removed {path.name} (a checkpoint write interrupted by a kill)")
-    if args.use_amp and ctx.device.type != "cuda":
-        logger.warning("--use_amp: mixed precision needs CUDA; training in float32 on the CPU")
+    if args.use_amp:
+        log_once(logger, resolve_amp(ctx.device, True))
     tb_log = create_summary_writer(output_dir / "tensorboard") if ctx.rank == 0 else None
 
     train_set, train_loader, train_sampler = _build_data(cfg, args, ctx, logger, training=True)

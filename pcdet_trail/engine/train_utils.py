@@ -20,6 +20,7 @@ import tqdm
 from torch.nn.utils import clip_grad_norm_
 
 from pcdet_trail.engine import dist as dist_utils
+from pcdet_trail.engine.amp import AmpContext  # noqa: F401  (also imported from here)
 from pcdet_trail.engine.optimization import current_lr
 from pcdet_trail.utils.checkpoint import (LATEST_CKPT_NAME, CheckpointError, checkpoint_state,  # noqa: F401
                                          remove_stale_temp_files, resume_candidates, rotate_checkpoints,
@@ -98,25 +99,13 @@ def _nonfinite_message(loss: torch.Tensor, terms: Dict[str, float], accumulated_
     return "; ".join(parts)
 
 
-class AmpContext:
-    """autocast + GradScaler on CUDA when enabled; plain fp32 (scaler disabled) otherwise."""
-
-    def __init__(self, device: torch.device, use_amp: bool, init_scale: float = 2.0 ** 16):
-        self.enabled = bool(use_amp) and device.type == "cuda"
-        self.device_type = device.type
-        self.scaler = torch.amp.GradScaler("cuda", enabled=self.enabled, init_scale=init_scale)
-
-    def autocast(self):
-        return torch.autocast(device_type=self.device_type, enabled=self.enabled)
-
-
 def train_step(model: torch.nn.Module, optimizer: Any, batch: Dict[str, Any], model_func: Callable,
                optim_cfg: Any, amp: AmpContext, accumulated_iter: int, cur_epoch: int, cur_it: int,
                logger: logging.Logger) -> Tuple[Optional[float], Dict[str, float], Dict[str, Any]]:
     """Forward, backward, clip, step. Returns (loss or None when the batch was skipped, terms, disp_dict)."""
     model.train()
     optimizer.zero_grad()
-    with amp.autocast():
+    with amp.autocast(model):  # low precision in the backbones only; heads and losses in float32
         loss, tb_dict, disp_dict = model_func(model, batch)
     terms = _loss_terms(tb_dict)
     finite = dist_utils.all_ranks_true(bool(torch.isfinite(loss.detach()).all()), loss.device)

@@ -197,7 +197,8 @@ def test_empty_loader_is_a_clear_error(tmp_path):
 
 
 def test_use_amp_on_cpu_trains_in_float32(tmp_path):
-    assert AmpContext(torch.device("cpu"), use_amp=True).enabled is False
+    from pcdet_trail.utils.cpu_features import bf16_support  # bf16 only where the CPU has it (tests/engine/test_amp.py)
+    assert AmpContext(torch.device("cpu"), use_amp=True, force_bf16=False).enabled is bf16_support().supported
     cfg, loader, model, optimizer = setup(tmp_path, epochs=1)
     assert run(cfg, loader, model, optimizer, tmp_path / "ckpt", use_amp=True) == 2
     assert all(p.dtype == torch.float32 for p in model.parameters())

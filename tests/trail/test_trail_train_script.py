@@ -49,3 +49,21 @@ def test_train_script_pretrains_on_an_unlabeled_folder_without_evaluation(tmp_pa
     for key in backbone:
         torch.testing.assert_close(model.state_dict()[key], state[key], msg=key)
     assert f"loaded {len(backbone)}/{len(model.state_dict())}" in caplog.text
+
+
+def test_dist_train_script_pretrains_on_two_cpu_processes(tmp_path):
+    """`bash scripts/dist_train.sh 2 --cfg_file cfgs/trail_models/...` as for any model (Gloo on CPU)."""
+    root = tmp_path / "kitti"
+    kitti_writer.write_dataset(root, 2, 0, seed=1, lidar=sensor.hdl64e(1024), log=lambda *_: None)
+    shutil.rmtree(root / "training" / "label_2")
+    out = tmp_path / "run"
+    cmd = ["bash", str(ROOT_DIR / "scripts" / "dist_train.sh"), "2", "--cfg_file", str(TINY), "--epochs", "1",
+           "--batch_size", "2", "--workers", "0", "--output_dir", str(out), "--set", "DATA_CONFIG.DATA_PATH",
+           str(root)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=str(tmp_path),
+                          env={**os.environ, "OMP_NUM_THREADS": "1", "PYTHON": sys.executable})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    state = torch.load(out / "ckpt" / "checkpoint_epoch_1.pth", weights_only=True)["model_state"]
+    assert any(key.startswith("backbone_3d.") for key in state) and not any(k.startswith("module.") for k in state)
+    log = "".join(p.read_text() for p in out.glob("log_train_*.txt"))
+    assert "End training" in log and "Start evaluation" not in log

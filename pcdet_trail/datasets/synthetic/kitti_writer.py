@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import List, Optional, Tuple
+from typing import List, Optional, Tuple, Union
 
 import numpy as np
 
@@ -183,12 +183,12 @@ def write_frame(root: Path, split_dir: str, frame_id: str, rng: np.random.Genera
     return sum(label.box_cam is not None for label in labels)
 
 
-def write_dataset(out: Path, num_frames: int, num_test_frames: int, seed: int,
+def write_dataset(out: Union[str, Path], num_frames: int, num_test_frames: int, seed: int,
                   lidar: Optional[sensor.LidarModel] = None, log=print, dontcare: bool = True,
                   car_density: float = 1.0) -> None:
     """`num_frames` labelled training frames (train/val split) and `num_test_frames` unlabelled test frames;
     `car_density` scales the traffic (see `scene.street_scene`)."""
-    lidar = lidar or sensor.hdl64e()
+    lidar, out = lidar or sensor.hdl64e(), Path(out)
     train_ids = ["%06d" % i for i in range(num_frames)]
     test_ids = ["%06d" % i for i in range(num_test_frames)]
     num_objects = 0

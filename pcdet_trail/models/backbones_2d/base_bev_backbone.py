@@ -1,5 +1,13 @@
-"""BaseBEVBackbone: the 2D conv pyramid on the BEV map, upsampled and concatenated (OpenPCDet's)."""
-from typing import List, Tuple
+"""BaseBEVBackbone: the 2D conv pyramid on the BEV map, upsampled and concatenated (OpenPCDet's).
+
+Memory layout (cfg `CHANNELS_LAST`, not in OpenPCDet): the input is made `torch.channels_last` once and every
+conv, BN, ReLU, transposed conv and the concatenation keep that layout, so the output is channels_last too (its
+consumers, the dense heads' 1x1 convs and `.permute(0, 2, 3, 1)`, take it without a copy). `True` always,
+`False` never, unset (default): only under CPU autocast (bf16, `--use_amp`), where oneDNN's channels_last
+kernels are the fast ones; float32 runs stay bit-identical to the contiguous layout by default (channels_last
+changes float32 sums by ~2e-6 relative).
+"""
+from typing import List, Optional, Tuple
 
 import torch
 import torch.nn as nn
@@ -82,6 +90,13 @@ class BaseBEVBackbone(nn.Module):
                 nn.ConvTranspose2d(c_in, c_in, k, stride=k, bias=False), _bn(c_in), nn.ReLU(),
             ))
         self.num_bev_features = c_in
+        self.channels_last: Optional[bool] = model_cfg.get('CHANNELS_LAST', None)
+
+    def use_channels_last(self, x: torch.Tensor) -> bool:
+        """CHANNELS_LAST if set, else True under CPU autocast only."""
+        if self.channels_last is not None:
+            return bool(self.channels_last)
+        return x.device.type == 'cpu' and torch.is_autocast_enabled('cpu')
 
     def forward(self, data_dict: dict) -> dict:
         """
@@ -91,6 +106,8 @@ class BaseBEVBackbone(nn.Module):
             data_dict with spatial_features_2d (B, num_bev_features, H', W'); SECOND: (B, 512, H, W)
         """
         x = data_dict['spatial_features']
+        if self.use_channels_last(x):
+            x = x.contiguous(memory_format=torch.channels_last)  # the one layout change; a no-op if already
         ups = []
         for i, block in enumerate(self.blocks):
             x = block(x)  # (B, NUM_FILTERS[i], H / stride_i, W / stride_i)

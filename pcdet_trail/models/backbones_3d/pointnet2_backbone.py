@@ -1,6 +1,8 @@
 """`PointNet2MSG` (OpenPCDet's `pcdet/models/backbones_3d/pointnet2_backbone.py`): PointRCNN's point-wise
 backbone, multi-scale set abstraction down to `SA_CONFIG.NPOINTS[-1]` points, then feature propagation back
-to every input point. Every frame must hold the same number of points (the `sample_points` processor)."""
+to every input point. Every frame must hold the same number of points (the `sample_points` processor).
+Features stay channels-last (B, N, C) from level to level (`forward_channels_last` of the pointnet2 modules);
+OpenPCDet's (B, C, N) layout is never built."""
 from __future__ import annotations
 
 from typing import List, Optional, Tuple
@@ -67,21 +69,22 @@ class PointNet2MSG(nn.Module):
         self._check_equal_counts(batch_idx, batch_size)
         xyz = xyz.view(batch_size, -1, 3)  # (B, n, 3)
         if features is not None:
-            features = features.view(batch_size, -1, features.shape[-1]).permute(0, 2, 1).contiguous()  # (B, C, n)
+            features = features.view(batch_size, -1, features.shape[-1])  # (B, n, C)
         l_xyz, l_features = [xyz], [features]
         for sa_module in self.SA_modules:
-            li_xyz, li_features = sa_module(l_xyz[-1], l_features[-1])  # (B, npoint, 3), (B, C_k, npoint)
+            li_xyz, li_features = sa_module.forward_channels_last(l_xyz[-1], l_features[-1])  # (B, npoint, C_k)
             l_xyz.append(li_xyz)
             l_features.append(li_features)
         l_features = self._propagate(l_xyz, l_features)
-        point_features = l_features[0].permute(0, 2, 1).contiguous()  # (B, n, C)
-        batch_dict['point_features'] = point_features.view(-1, point_features.shape[-1])
+        point_features = l_features[0]  # (B, n, C)
+        batch_dict['point_features'] = point_features.reshape(-1, point_features.shape[-1])
         batch_dict['point_coords'] = torch.cat((batch_idx[:, None].float(), l_xyz[0].view(-1, 3)), dim=1)
         return batch_dict
 
     def _propagate(self, l_xyz: List[torch.Tensor], l_features: List[torch.Tensor]) -> List[torch.Tensor]:
-        """Feature propagation from the coarsest level up: level i-1 gets FP(level i-1, level i)."""
+        """Feature propagation from the coarsest level up: level i-1 gets FP(level i-1, level i) (channels-last)."""
         l_features = list(l_features)
         for i in range(-1, -(len(self.FP_modules) + 1), -1):
-            l_features[i - 1] = self.FP_modules[i](l_xyz[i - 1], l_xyz[i], l_features[i - 1], l_features[i])
+            l_features[i - 1] = self.FP_modules[i].forward_channels_last(
+                l_xyz[i - 1], l_xyz[i], l_features[i - 1], l_features[i])
         return l_features

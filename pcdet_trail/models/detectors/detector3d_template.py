@@ -109,6 +109,16 @@ class Detector3DTemplate(nn.Module):
 
         return post_processing(self, batch_dict)
 
+    def fuse_for_inference(self) -> "Detector3DTemplate":
+        """Fold each Conv/Linear + BatchNorm pair for inference and return the model (opt-in; test.py `--fuse`,
+        demo.py by default). `state_dict()` is untouched: the parameters stay in their modules and the folded
+        weights are recomputed after any load; in train mode the modules run unfolded. Undo with
+        `pcdet_trail.models.model_utils.fusion.unfuse(model)`."""
+        from pcdet_trail.models.model_utils import fusion
+
+        fusion.fuse(self)
+        return self
+
     @staticmethod
     def generate_recall_record(box_preds, recall_dict, batch_index, data_dict=None, thresh_list=None):
         from pcdet_trail.models.model_utils.post_processing import generate_recall_record

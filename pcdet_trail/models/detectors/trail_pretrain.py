@@ -17,7 +17,8 @@ IPD + ICS losses. `MODEL.TRAIL` keys (defaults in `TrailPretrainConfig`):
     NSAMPLE 16, RADIUS 1.0, NEIGHBOUR_POOL 65536,
     DESCRIPTOR: {ENABLED True (False = ProposalContrast-style baseline, backbone features only), K 7,
                  LEXSORT True, NORMALIZE none, RING_RESTRICTED False (R-TraIL), NUM_BEAMS 64, RESIZE [16, 7],
-                 CENTER_ROW mean (mean of the rows | first: the centre's own row, point-aligned without lexsort)},
+                 CENTER_ROW mean (mean of the rows | first: row 0 of the ball, usually the centre's own row;
+                 point-aligned without lexsort)},
     MAE: {D_MODEL null (= the width of P*, no input projection), ATTN_CHANNELS null (Q/K/V width D, = D_MODEL; the
           shipped cfgs use 128, ProposalContrast's encoder width C/4), NUM_LAYERS 3, NUM_HEADS 4 (1 = multi-head off), FFN_CHANNELS null
           (= 2 D_MODEL), DROPOUT 0.0, RELATIVE_TO input (x_n - x_c of the input | layer: of each layer's query)},

@@ -5,6 +5,8 @@ Each RoI pools up to `ROI_POINT_POOL.NUM_SAMPLED_POINTS` of the first-stage poin
 lifts [xyz, point score, depth] to the point-feature width, merges both, and runs a small PointNet++
 (`SA_CONFIG`) down to one vector per RoI, from which `CLS_FC` / `REG_FC` predict a score and a residual.
 As in OpenPCDet, pooling runs without gradient: the second stage does not train the backbone.
+The point net runs channels-last on the pooled (RoI, point, channel) rows (`ops.pointnet2.shared_mlp`), with
+the same modules and parameters as OpenPCDet's Conv2d layers.
 """
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ from typing import List
 import torch
 import torch.nn as nn
 
+from pcdet_trail.ops.pointnet2 import shared_mlp as mlp_rows
 from pcdet_trail.ops.pointnet2.pointnet2_batch import pointnet2_modules
 from pcdet_trail.ops.roipoint_pool3d import roipoint_pool3d_utils
 from pcdet_trail.utils import common_utils
@@ -137,7 +140,13 @@ class PointRCNNHead(RoIHeadTemplate):
         return batch_dict
 
     def _point_net(self, pooled: torch.Tensor) -> torch.Tensor:
-        """(BM, S, 5 + C) -> (BM, C', 1): xyz-up + merge with the point features, then the SA levels."""
+        """(BM, S, 5 + C) -> (BM, C', 1): xyz-up + merge with the point features, then the SA levels.
+
+        Eval (no gradients, BN statistics fixed) runs channels-last in chunks of RoIs; training runs the
+        1x1 convolutions in OpenPCDet's (BM, C, S, 1) layout, whose rounding the train-mode BatchNorms of
+        the SA levels would otherwise amplify into differences from OpenPCDet's gradients."""
+        if mlp_rows.can_chunk(self.xyz_up_layer) and mlp_rows.can_chunk(self.merge_down_layer):
+            return self._point_net_rows(pooled)
         prefix = NUM_PREFIX_CHANNELS
         xyz_input = pooled[..., 0:prefix].transpose(1, 2).unsqueeze(dim=3).contiguous()  # (BM, 5, S, 1)
         xyz_features = self.xyz_up_layer(xyz_input)  # (BM, C, S, 1)
@@ -147,3 +156,20 @@ class PointRCNNHead(RoIHeadTemplate):
         for sa_module in self.SA_modules:
             xyz, features = sa_module(xyz, features)
         return features
+
+    def _point_net_rows(self, pooled: torch.Tensor) -> torch.Tensor:
+        """`_point_net` channels-last on the pooled rows, xyz-up and merge chunk by chunk of RoIs."""
+        prefix = NUM_PREFIX_CHANNELS
+        num_rois, sampled, width = pooled.shape
+        rows = pooled.reshape(num_rois * sampled, width)  # one row per pooled point
+
+        def make_rows(g0: int, g1: int) -> torch.Tensor:  # rows of RoIs g0..g1-1: [xyz-up features, point features]
+            part = rows[g0 * sampled:g1 * sampled]
+            xyz_features = mlp_rows.apply_layers(self.xyz_up_layer, part[:, 0:prefix])  # (r, C)
+            return torch.cat((xyz_features, part[:, prefix:]), dim=1)  # (r, 2C)
+        merged = mlp_rows.grouped_mlp(self.merge_down_layer, make_rows, num_rois, sampled, 2 * (width - prefix),
+                                      pool_method=None)  # (BM * S, C)
+        xyz, features = pooled[..., 0:3].contiguous(), merged.view(num_rois, sampled, -1)  # (BM, S, 3), (BM, S, C)
+        for sa_module in self.SA_modules:
+            xyz, features = sa_module.forward_channels_last(xyz, features)
+        return features.view(num_rois, -1, 1)  # (BM, 1, C') -> (BM, C', 1), the same memory

@@ -5,6 +5,9 @@ Each RoI gets GRID_SIZE^3 grid points at the centres of a regular grid over the 
 then rotated by its heading and moved to its centre); each grid point pools the keypoint features
 `point_features` weighted by their foreground score `point_cls_scores` with a multi-scale set abstraction
 (ROI_GRID_POOL); the flattened grid goes through SHARED_FC, then CLS_FC -> `rcnn_cls` and REG_FC -> `rcnn_reg`.
+In eval (no gradients) the FC stacks run as matrix products on (RoI, channel) rows with the Conv1d weights
+(`ops.pointnet2.shared_mlp`); training runs the Conv1d modules on (RoI, C, 1), as OpenPCDet, so that dropout
+draws and rounding stay OpenPCDet's.
 """
 from __future__ import annotations
 
@@ -13,6 +16,7 @@ from typing import Tuple
 import torch
 import torch.nn as nn
 
+from pcdet_trail.ops.pointnet2 import shared_mlp as mlp_rows
 from pcdet_trail.ops.pointnet2.pointnet2_stack import pointnet2_modules as stack_modules
 from pcdet_trail.utils import common_utils
 
@@ -103,6 +107,19 @@ class PVRCNNHead(RoIHeadTemplate):
                                              features=point_features.contiguous())  # (BN G^3, C)
         return pooled.view(-1, grid_size ** 3, pooled.shape[-1])
 
+    def fc_heads(self, pooled: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """pooled (BN, G^3, C) -> flattened channel-major -> SHARED_FC -> (rcnn_cls (BN, K), rcnn_reg (BN, code))."""
+        batch_size_rcnn = pooled.shape[0]
+        flat = pooled.permute(0, 2, 1).reshape(batch_size_rcnn, -1)  # (BN, C * G^3), channel-major
+        stacks = (self.shared_fc_layer, self.cls_layers, self.reg_layers)
+        if all(mlp_rows.can_chunk(layers) for layers in stacks):  # eval: rows through the Conv1d weights
+            shared = mlp_rows.apply_layers(self.shared_fc_layer, flat)  # (BN, 256)
+            return mlp_rows.apply_layers(self.cls_layers, shared), mlp_rows.apply_layers(self.reg_layers, shared)
+        shared = self.shared_fc_layer(flat[:, :, None])  # (BN, 256, 1)
+        rcnn_cls = self.cls_layers(shared).transpose(1, 2).contiguous().squeeze(dim=1)  # (BN, 1 or K)
+        rcnn_reg = self.reg_layers(shared).transpose(1, 2).contiguous().squeeze(dim=1)  # (BN, code)
+        return rcnn_cls, rcnn_reg
+
     # ------------------------------------------------------------------------------------------- forward
     def forward(self, batch_dict: dict) -> dict:
         nms_config = self.model_cfg.NMS_CONFIG['TRAIN' if self.training else 'TEST']
@@ -116,11 +133,7 @@ class PVRCNNHead(RoIHeadTemplate):
                 batch_dict['roi_labels'] = targets_dict['roi_labels']
 
         pooled = self.roi_grid_pool(batch_dict)  # (BN, G^3, C)
-        batch_size_rcnn = pooled.shape[0]
-        flat = pooled.permute(0, 2, 1).reshape(batch_size_rcnn, -1, 1)  # (BN, C * G^3, 1), channel-major
-        shared = self.shared_fc_layer(flat)
-        rcnn_cls = self.cls_layers(shared).transpose(1, 2).contiguous().squeeze(dim=1)  # (BN, 1 or K)
-        rcnn_reg = self.reg_layers(shared).transpose(1, 2).contiguous().squeeze(dim=1)  # (BN, code)
+        rcnn_cls, rcnn_reg = self.fc_heads(pooled)  # (BN, 1 or K), (BN, code)
 
         if self.training:
             targets_dict['rcnn_cls'] = rcnn_cls

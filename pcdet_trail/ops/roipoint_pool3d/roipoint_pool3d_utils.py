@@ -3,16 +3,62 @@
 For every box, enlarged by `pool_extra_width`, the points inside (OpenPCDet's CUDA test, margin 1e-5)
 are taken in index order, the first `num_sampled_points` of them, repeated cyclically to fill all
 slots; a box without points gets zeros and pooled_empty_flag = 1.
+
+CPU tensors (with numba, see `ops._numba`) scan the points of each box in index order and stop at
+`num_sampled_points` hits (`_first_points_in_boxes`), with the inside test's float32 arithmetic of
+`roiaware_pool3d_utils.box_local_coords` (rotation terms and half sizes computed by torch, the per-point
+sub / mul / add / compare in the kernel), so the same points are picked without an (M, N) mask.
 """
 from __future__ import annotations
 
 from typing import Sequence, Tuple, Union
 
+import numpy as np
 import torch
 import torch.nn as nn
 
 from ...utils import box_utils
+from .._numba import njit, use_kernels
 from ..roiaware_pool3d.roiaware_pool3d_utils import GPU_MARGIN, points_in_boxes_mask
+
+
+@njit(cache=True)
+def _first_points_in_boxes(points: np.ndarray, boxes: np.ndarray, num_sampled_points: int):
+    """points (N, 3) float32; boxes (M, 8) float32 [cx, cy, cz, cos, sin, half_x + margin, half_y + margin,
+    half_z] -> (idx (M, num_sampled_points) int64 cyclic, count (M,) int64)."""
+    num_boxes, num_points = boxes.shape[0], points.shape[0]
+    idx = np.zeros((num_boxes, num_sampled_points), dtype=np.int64)
+    count = np.zeros(num_boxes, dtype=np.int64)
+    for m in range(num_boxes):
+        cx, cy, cz, cosa, sina = boxes[m, 0], boxes[m, 1], boxes[m, 2], boxes[m, 3], boxes[m, 4]
+        neg_sina = -sina
+        found = 0
+        for k in range(num_points):
+            sx, sy, sz = points[k, 0] - cx, points[k, 1] - cy, points[k, 2] - cz
+            local_x = sx * cosa + sy * neg_sina
+            local_y = sx * sina + sy * cosa
+            if abs(sz) <= boxes[m, 7] and abs(local_x) < boxes[m, 5] and abs(local_y) < boxes[m, 6]:
+                idx[m, found] = k
+                found += 1
+                if found == num_sampled_points:
+                    break
+        count[m] = found
+        for s in range(found, num_sampled_points):
+            idx[m, s] = idx[m, s % found] if found > 0 else 0
+    return idx, count
+
+
+def first_points_in_boxes_cpu(points: torch.Tensor, boxes: torch.Tensor, num_sampled_points: int,
+                              margin: float = GPU_MARGIN) -> Tuple[torch.Tensor, torch.Tensor]:
+    """`first_points_cyclic(points_in_boxes_mask(points, boxes, margin), num_sampled_points)` by one numba
+    scan: points (N, 3), boxes (M, 7) CPU -> (idx (M, num_sampled_points) long, count (M,) long)."""
+    points, boxes = points[:, 0:3].float(), boxes[:, 0:7].float()
+    heading = -boxes[:, 6]  # the rotation terms exactly as box_local_coords computes them
+    table = torch.stack([boxes[:, 0], boxes[:, 1], boxes[:, 2], torch.cos(heading), torch.sin(heading),
+                         boxes[:, 3] / 2 + margin, boxes[:, 4] / 2 + margin, boxes[:, 5] / 2], dim=1)
+    idx, count = _first_points_in_boxes(np.ascontiguousarray(points.numpy()), np.ascontiguousarray(table.numpy()),
+                                        int(num_sampled_points))
+    return torch.from_numpy(idx), torch.from_numpy(count)
 
 
 def first_points_cyclic(mask: torch.Tensor, num_sampled_points: int) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -55,8 +101,11 @@ class RoIPointPool3d(nn.Module):
         pooled, flags = [], []
         for b in range(batch):  # loop over frames
             boxes = box_utils.enlarge_box3d(boxes3d[b].float(), self.pool_extra_width)
-            mask = points_in_boxes_mask(points[b], boxes, margin=GPU_MARGIN)  # (M, N)
-            idx, count = first_points_cyclic(mask, self.num_sampled_points)
+            if points.device.type == "cpu" and use_kernels(points.device) and self.num_sampled_points > 0:
+                idx, count = first_points_in_boxes_cpu(points[b], boxes, self.num_sampled_points)
+            else:
+                mask = points_in_boxes_mask(points[b], boxes, margin=GPU_MARGIN)  # (M, N)
+                idx, count = first_points_cyclic(mask, self.num_sampled_points)
             frame = torch.cat([points[b], point_features[b].to(points.dtype)], dim=1)  # (N, 3 + C)
             empty = count == 0
             sampled = frame[idx] if frame.shape[0] > 0 else frame.new_zeros((*idx.shape, frame.shape[1]))

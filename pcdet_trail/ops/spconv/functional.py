@@ -8,6 +8,8 @@ Two paths with the same maths:
 * any other device (and `backend="torch"`, or a CPU without numba, see `ops._numba`): plain torch ops,
   autograd for free; on CUDA `index_add_` uses float atomics, so results match to rounding but their
   summation order is not fixed.
+Under autocast (fp16 on CUDA, bf16 on CPU) the GEMMs run in the low dtype and their sums over kernel offsets
+in the features' float32; the output stays float32.
 """
 from __future__ import annotations
 
@@ -46,9 +48,25 @@ def _identity_pairs(num: int, centre: int, num_offsets: int):
     return rows, ptr
 
 
+def _cpu_autocast_dtype() -> Optional[torch.dtype]:
+    """bfloat16 inside `torch.autocast('cpu', dtype=torch.bfloat16)`, else None."""
+    if torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16:
+        return torch.bfloat16
+    return None
+
+
+def _mm(a: torch.Tensor, b: torch.Tensor, low: Optional[torch.dtype]) -> torch.Tensor:
+    """a @ b; with `low` (bf16) the GEMM runs in it (oneDNN accumulates in float32) and its result is rounded
+    to `low` (the caller adds it to a float32 buffer)."""
+    return torch.mm(a.to(low), b.to(low)) if low is not None else torch.mm(a, b)
+
+
 def _apply_pairs(x: torch.Tensor, w: torch.Tensor, src: np.ndarray, dst: np.ndarray, ptr: np.ndarray,
-                 centre: Optional[int], out: torch.Tensor) -> None:
-    """out[dst] += x[src] @ w[k] over every offset's pairs, plus out += x @ w[centre]; w (K, Ci, Co)."""
+                 centre: Optional[int], out: torch.Tensor, low: Optional[torch.dtype] = None) -> None:
+    """out[dst] += x[src] @ w[k] over every offset's pairs, plus out += x @ w[centre]; w (K, Ci, Co).
+
+    `low` (bf16 under CPU autocast): the torch.mm GEMMs of wide layers run in bf16, the sums over offsets stay in
+    `out`'s float32; the fused numba kernel of narrow layers always runs in float32."""
     from . import _cpu_kernels as kernels
     if w.shape[1] * w.shape[2] <= _FUSED_MAX_WEIGHTS:
         if centre is not None:
@@ -56,8 +74,12 @@ def _apply_pairs(x: torch.Tensor, w: torch.Tensor, src: np.ndarray, dst: np.ndar
             kernels.gather_gemm_scatter(x.numpy(), w.numpy(), rows, rows, centre_ptr, out.numpy())
         kernels.gather_gemm_scatter(x.numpy(), w.numpy(), src, dst, ptr, out.numpy())
         return
+    w_low = w.to(low) if low is not None else None
     if centre is not None:
-        out.addmm_(x, w[centre])
+        if low is None:
+            out.addmm_(x, w[centre])
+        else:
+            out.add_(_mm(x, w_low[centre], low))
     counts = np.diff(ptr)
     if counts.max(initial=0) == 0:
         return
@@ -66,13 +88,17 @@ def _apply_pairs(x: torch.Tensor, w: torch.Tensor, src: np.ndarray, dst: np.ndar
     for k in np.flatnonzero(counts):
         a, b = int(ptr[k]), int(ptr[k + 1])
         kernels.gather_rows(x.numpy(), src, a, b, x_buf.numpy())
-        torch.mm(x_buf[: b - a], w[k], out=y_buf[: b - a])
+        if low is None:
+            torch.mm(x_buf[: b - a], w[k], out=y_buf[: b - a])
+        else:
+            y_buf[: b - a].copy_(_mm(x_buf[: b - a], w_low[k], low))
         kernels.scatter_add_rows(y_buf.numpy(), dst, a, b, out.numpy())
 
 
 def _weight_grad(x: torch.Tensor, g: torch.Tensor, src: np.ndarray, dst: np.ndarray, ptr: np.ndarray,
-                 centre: Optional[int], gw: torch.Tensor) -> None:
-    """gw[k] += x[src]^T g[dst] over every offset's pairs, plus gw[centre] += x^T g; gw (K, Ci, Co)."""
+                 centre: Optional[int], gw: torch.Tensor, low: Optional[torch.dtype] = None) -> None:
+    """gw[k] += x[src]^T g[dst] over every offset's pairs, plus gw[centre] += x^T g; gw (K, Ci, Co)
+    (the GEMMs of wide layers in `low` when given, as in `_apply_pairs`)."""
     from . import _cpu_kernels as kernels
     if gw.shape[1] * gw.shape[2] <= _FUSED_MAX_WEIGHTS:
         if centre is not None:
@@ -81,7 +107,10 @@ def _weight_grad(x: torch.Tensor, g: torch.Tensor, src: np.ndarray, dst: np.ndar
         kernels.weight_grad(x.numpy(), g.numpy(), src, dst, ptr, gw.numpy())
         return
     if centre is not None:
-        gw[centre].addmm_(x.t(), g)
+        if low is None:
+            gw[centre].addmm_(x.t(), g)
+        else:
+            gw[centre].add_(_mm(x.t(), g, low))
     counts = np.diff(ptr)
     if counts.max(initial=0) == 0:
         return
@@ -91,7 +120,10 @@ def _weight_grad(x: torch.Tensor, g: torch.Tensor, src: np.ndarray, dst: np.ndar
         a, b = int(ptr[k]), int(ptr[k + 1])
         kernels.gather_rows(x.numpy(), src, a, b, x_buf.numpy())
         kernels.gather_rows(g.numpy(), dst, a, b, g_buf.numpy())
-        gw[k].addmm_(x_buf[: b - a].t(), g_buf[: b - a])
+        if low is None:
+            gw[k].addmm_(x_buf[: b - a].t(), g_buf[: b - a])
+        else:
+            gw[k].add_(_mm(x_buf[: b - a].t(), g_buf[: b - a], low))
 
 
 class _SparseConvCPU(torch.autograd.Function):
@@ -101,9 +133,11 @@ class _SparseConvCPU(torch.autograd.Function):
     def forward(ctx, features, weight, src, dst, ptr, centre, num_out):
         x = features.detach().contiguous()
         out = _zeros((num_out, weight.shape[0]), features.dtype)
-        _apply_pairs(x, _kernel_major(weight), src, dst, ptr, centre, out)
+        low = _cpu_autocast_dtype() if features.dtype == torch.float32 else None
+        _apply_pairs(x, _kernel_major(weight), src, dst, ptr, centre, out, low)
         ctx.save_for_backward(x, weight)
         ctx.pairs = (src, dst, ptr, centre)
+        ctx.low = low  # the backward GEMMs in the forward's precision
         return out
 
     @staticmethod
@@ -115,11 +149,11 @@ class _SparseConvCPU(torch.autograd.Function):
         if ctx.needs_input_grad[0]:
             w_t = _kernel_major(weight).transpose(1, 2).contiguous()  # (K, C_out, C_in)
             grad_x = _zeros(tuple(x.shape), x.dtype)
-            _apply_pairs(g, w_t, dst, src, ptr, centre, grad_x)
+            _apply_pairs(g, w_t, dst, src, ptr, centre, grad_x, ctx.low)
         if ctx.needs_input_grad[1]:
             c_out, c_in = weight.shape[0], weight.shape[-1]
             gw = _zeros((len(ptr) - 1, c_in, c_out), weight.dtype)  # (K, C_in, C_out)
-            _weight_grad(x, g, src, dst, ptr, centre, gw)
+            _weight_grad(x, g, src, dst, ptr, centre, gw, ctx.low)
             grad_w = gw.permute(2, 0, 1).reshape(weight.shape)
         return grad_x, grad_w, None, None, None, None, None
 
@@ -132,12 +166,13 @@ def _torch_path(features: torch.Tensor, weight: torch.Tensor, book: IndiceData, 
     for k, pair in enumerate(book.pairs):
         w_k = w[:, k, :].t()  # (C_in, C_out)
         if pair is None:  # SubM centre: every site with itself
-            out = out + features @ w_k
+            out = out + (features @ w_k).to(out.dtype)
             continue
         src, dst = (pair[1], pair[0]) if inverse else pair
         if src.shape[0] == 0:
             continue
-        out.index_add_(0, dst, features.index_select(0, src) @ w_k)
+        # under autocast the product is fp16/bf16: summed into the features' (float32) dtype
+        out.index_add_(0, dst, (features.index_select(0, src) @ w_k).to(out.dtype))
     return out
 
 

@@ -12,7 +12,9 @@ import torch.nn as nn
 from torch.autograd import Function
 
 from ... import neighbors
+from ..ball_query_scan import ball_query_scan, scan_applies
 from ..sampling import furthest_point_sample_batch
+from ..shared_mlp import GroupedRows, projected_table, should_project
 
 
 def _check_ndim(tensor: torch.Tensor, ndim: int, name: str, layout: str) -> None:
@@ -151,9 +153,15 @@ class BallQuery(Function):
         """
         _check_ndim(xyz, 3, "xyz", "(B, N, 3)")
         _check_ndim(new_xyz, 3, "new_xyz", "(B, npoint, 3)")
-        rows = [neighbors.ball_query(xyz[b], new_xyz[b], radius, nsample)[0] for b in range(xyz.shape[0])]
-        idx = (torch.stack(rows).to(xyz.device).int() if rows else
-               torch.zeros((0, new_xyz.shape[1], nsample), dtype=torch.int32, device=xyz.device))
+        if xyz.shape[2] != 3 or new_xyz.shape[2] != 3 or xyz.shape[0] != new_xyz.shape[0]:
+            raise ValueError(f"ball_query: expected xyz (B, N, 3) and new_xyz (B, npoint, 3), got "
+                             f"{tuple(xyz.shape)} and {tuple(new_xyz.shape)}")
+        if scan_applies(xyz) and xyz.shape[0] > 0:  # small frames: one numba scan over all of them
+            idx = ball_query_scan(radius, nsample, xyz, new_xyz)
+        else:
+            rows = [neighbors.ball_query(xyz[b], new_xyz[b], radius, nsample)[0] for b in range(xyz.shape[0])]
+            idx = (torch.stack(rows).to(xyz.device).int() if rows else
+                   torch.zeros((0, new_xyz.shape[1], nsample), dtype=torch.int32, device=xyz.device))
         ctx.mark_non_differentiable(idx)
         return idx
 
@@ -186,6 +194,55 @@ class QueryAndGroup(nn.Module):
             return torch.cat([grouped_xyz, grouped_features], dim=1)
         return grouped_features
 
+    def row_maker(self, xyz: torch.Tensor, new_xyz: torch.Tensor, features_cl: Optional[torch.Tensor] = None,
+                  first_conv: Optional[nn.Module] = None) -> GroupedRows:
+        """The same grouping channels-last, made lazily: xyz (B, N, 3), new_xyz (B, npoint, 3), features_cl
+        (B, N, C) -> rows of B * npoint groups of nsample rows [xyz - centre, features] (3 + C channels).
+
+        With `first_conv` (the MLP's leading 1x1 conv) and enough feature channels, the rows are that conv's
+        output instead, computed per point and gathered (`shared_mlp.projected_table`)."""
+        idx = ball_query(self.radius, self.nsample, xyz, new_xyz)  # (B, npoint, nsample)
+        offsets = torch.arange(xyz.shape[0], device=xyz.device) * xyz.shape[1]
+        flat_idx = (idx.long() + offsets[:, None, None]).view(-1, self.nsample)  # (B * npoint, nsample)
+        centres = new_xyz.reshape(-1, 3)  # (B * npoint, 3)
+        nsample = self.nsample
+        if (first_conv is not None and self.use_xyz and features_cl is not None
+                and should_project(xyz.shape[0] * xyz.shape[1], flat_idx.numel(), features_cl.shape[2])):
+            table, w_xyz = projected_table(features_cl.reshape(-1, features_cl.shape[2]), first_conv, 3)
+            points = xyz.reshape(-1, 3)
+
+            def make_projected(g0: int, g1: int) -> torch.Tensor:
+                rows_idx = flat_idx[g0:g1].reshape(-1)
+                offsets_xyz = points.index_select(0, rows_idx).view(g1 - g0, nsample, 3) - centres[g0:g1, None, :]
+                rows = table.index_select(0, rows_idx)  # ((g1 - g0) * nsample, C1)
+                return rows.addmm_(offsets_xyz.view(-1, 3).to(rows.dtype), w_xyz.t().to(rows.dtype))  # bf16 rows under autocast
+            return GroupedRows(make_projected, flat_idx.shape[0], nsample, table.shape[1], projected=True, fresh=True)
+
+        table = row_table(xyz, features_cl, self.use_xyz)  # (B * N, 3 + C)
+        subtract = self.use_xyz
+
+        def make_rows(g0: int, g1: int) -> torch.Tensor:
+            rows = table.index_select(0, flat_idx[g0:g1].reshape(-1))  # ((g1 - g0) * nsample, 3 + C)
+            if subtract:
+                rows.view(g1 - g0, nsample, -1)[:, :, 0:3] -= centres[g0:g1, None, :]
+            return rows
+        return GroupedRows(make_rows, flat_idx.shape[0], nsample, table.shape[1], fresh=True)
+
+
+def row_table(xyz: torch.Tensor, features_cl: Optional[torch.Tensor], use_xyz: bool) -> torch.Tensor:
+    """Per-point rows (B * N, [3 +] C) of xyz (B, N, 3) and features_cl (B, N, C), in OpenPCDet's channel
+    order (xyz first)."""
+    if features_cl is None:
+        if not use_xyz:
+            raise ValueError("QueryAndGroup: features is None and use_xyz is False, nothing to group")
+        return xyz.reshape(-1, 3)
+    if features_cl.shape[:2] != xyz.shape[:2]:
+        raise ValueError(f"features: expected shape {tuple(xyz.shape[:2])} + (C,) channels-last, "
+                         f"got {tuple(features_cl.shape)}")
+    if use_xyz:
+        return torch.cat([xyz, features_cl], dim=2).view(-1, 3 + features_cl.shape[2])
+    return features_cl.reshape(-1, features_cl.shape[2])
+
 
 class GroupAll(nn.Module):
     def __init__(self, use_xyz: bool = True):
@@ -203,3 +260,13 @@ class GroupAll(nn.Module):
         if self.use_xyz:
             return torch.cat([grouped_xyz, grouped_features], dim=1)
         return grouped_features
+
+    def row_maker(self, xyz: torch.Tensor, new_xyz: Optional[torch.Tensor] = None,
+                  features_cl: Optional[torch.Tensor] = None, first_conv: Optional[nn.Module] = None) -> GroupedRows:
+        """Channels-last: (make_rows, B, N, 3 + C); make_rows(g0, g1) gives the rows of frames g0..g1-1."""
+        table = row_table(xyz, features_cl, self.use_xyz) if features_cl is not None else xyz.reshape(-1, 3)
+        num_points = xyz.shape[1]
+
+        def make_rows(g0: int, g1: int) -> torch.Tensor:
+            return table[g0 * num_points:g1 * num_points]
+        return GroupedRows(make_rows, xyz.shape[0], num_points, table.shape[1])

@@ -4,6 +4,9 @@ Constructor signatures and state_dict layout follow OpenPCDet: `mlps.<scale>.<j>
 bias), BatchNorm2d, ReLU repeated; StackPointnetFPModule has `mlp.<j>`. Unlike OpenPCDet, neither the
 caller's `mlps` lists nor the cfg passed to `build_local_aggregation_module` are modified in place,
 so a model can be built twice from one cfg.
+
+The shared MLPs run channels-last on one row per (centre, sample) (`..shared_mlp`, chunked in eval), so the
+stacked (M, C) features never go through a (1, C, M, nsample) layout.
 """
 from __future__ import annotations
 
@@ -12,7 +15,8 @@ from typing import List, Optional, Tuple
 import torch
 import torch.nn as nn
 
-from ..pointnet2_batch.pointnet2_modules import pool_samples, shared_mlp
+from .. import shared_mlp as mlp_rows
+from ..pointnet2_batch.pointnet2_modules import shared_mlp
 from . import pointnet2_utils
 
 
@@ -67,13 +71,20 @@ class StackSAModuleMSG(nn.Module):
                 empty_voxel_set_zeros: bool = True) -> Tuple[torch.Tensor, torch.Tensor]:
         """xyz (N1+N2.., 3), new_xyz (M1+M2.., 3), features (N1+N2.., C)
         -> new_xyz (M1+M2.., 3), new_features (M1+M2.., sum_k mlps[k][-1])."""
-        pooled = []
-        for grouper, mlp in zip(self.groupers, self.mlps):
-            grouped, _ = grouper(xyz, xyz_batch_cnt, new_xyz, new_xyz_batch_cnt, features)  # (M, C, nsample)
-            grouped = grouped.permute(1, 0, 2).unsqueeze(0)  # (1, C, M, nsample)
-            new_features = pool_samples(mlp(grouped), self.pool_method)  # (1, C_out, M)
-            pooled.append(new_features.squeeze(0).permute(1, 0))  # (M, C_out)
-        return new_xyz, torch.cat(pooled, dim=1)
+        makers = [grouper.row_maker(xyz, xyz_batch_cnt, new_xyz, new_xyz_batch_cnt, features,
+                                    first_conv=mlp_rows.first_conv(mlp), skip_empty=mlp_rows.can_chunk(mlp))
+                  for grouper, mlp in zip(self.groupers, self.mlps)]
+        widths = [mlp_rows.out_width(mlp, maker.channels) for mlp, maker in zip(self.mlps, makers)]
+        out = None
+        if all(mlp_rows.can_chunk(mlp) for mlp in self.mlps):  # eval: every scale writes into its columns
+            dtype = torch.promote_types(xyz.dtype, features.dtype) if features is not None else xyz.dtype
+            out = xyz.new_empty((new_xyz.shape[0], sum(widths)), dtype=dtype)
+        pooled, start = [], 0
+        for grouped, mlp, width in zip(makers, self.mlps, widths):
+            target = out[:, start:start + width] if out is not None else None
+            pooled.append(mlp_rows.run_grouped(mlp, grouped, self.pool_method, out=target))  # (M, width)
+            start += width
+        return new_xyz, out if out is not None else torch.cat(pooled, dim=1)
 
 
 class StackPointnetFPModule(nn.Module):
@@ -93,5 +104,5 @@ class StackPointnetFPModule(nn.Module):
         interpolated = pointnet2_utils.three_interpolate(known_feats, idx, weight)  # (N, C2)
         if unknown_feats is not None:
             interpolated = torch.cat([interpolated, unknown_feats], dim=1)  # (N, C2 + C1)
-        new_features = self.mlp(interpolated.permute(1, 0)[None, :, :, None])  # (1, C_out, N, 1)
-        return new_features.squeeze(0).squeeze(-1).permute(1, 0)
+        return mlp_rows.grouped_mlp(self.mlp, lambda g0, g1: interpolated[g0:g1], interpolated.shape[0], 1,
+                                    interpolated.shape[1], None)  # (N, C_out)

@@ -17,6 +17,7 @@ from ... import neighbors
 from ..pointnet2_batch.pointnet2_utils import (  # noqa: F401  (OpenPCDet exports the padded FPS here too)
     FarthestPointSampling, farthest_point_sample, furthest_point_sample)
 from ..sampling import check_fps_input, fps_frame_cpu, fps_torch
+from ..shared_mlp import GroupedRows, RowMaker, projected_table, should_project
 
 
 def _counts(batch_cnt: Union[torch.Tensor, Sequence[int]], total: int, name: str) -> List[int]:
@@ -75,17 +76,24 @@ class BallQuery(Function):
 ball_query = BallQuery.apply
 
 
+def global_group_index(num_rows: int, features_batch_cnt, idx: torch.Tensor, idx_batch_cnt) -> torch.Tensor:
+    """Frame-local idx (M1+M2.., nsample) -> (M1+M2.., nsample) long rows of the stacked (N1+N2.., C) table.
+
+    Rows of a frame with no points (empty balls) would point past it; they are clamped into range."""
+    f_counts = _counts(features_batch_cnt, num_rows, "features_batch_cnt")
+    i_counts = _counts(idx_batch_cnt, idx.shape[0], "idx_batch_cnt")
+    starts = torch.tensor(_offsets(f_counts), dtype=torch.long, device=idx.device)
+    global_idx = idx.long() + starts[_frame_of_rows(i_counts, idx.device)][:, None]  # (M, nsample)
+    return global_idx.clamp(max=max(num_rows - 1, 0))
+
+
 class GroupingOperation(Function):
     @staticmethod
     def forward(ctx, features: torch.Tensor, features_batch_cnt: torch.Tensor,
                 idx: torch.Tensor, idx_batch_cnt: torch.Tensor) -> torch.Tensor:
         """features (N1+N2.., C), idx (M1+M2.., nsample) local to each frame -> (M1+M2.., C, nsample)."""
-        f_counts = _counts(features_batch_cnt, features.shape[0], "features_batch_cnt")
-        i_counts = _counts(idx_batch_cnt, idx.shape[0], "idx_batch_cnt")
-        starts = torch.tensor(_offsets(f_counts), dtype=torch.long, device=features.device)
-        global_idx = idx.long() + starts[_frame_of_rows(i_counts, features.device)][:, None]  # (M, nsample)
-        # Rows of a frame with no features (empty balls) point past it; clamp them into range.
-        global_idx = global_idx.clamp(max=max(features.shape[0] - 1, 0))
+        global_idx = global_group_index(features.shape[0], features_batch_cnt, idx.to(features.device),
+                                        idx_batch_cnt)
         ctx.save_for_backward(global_idx)
         ctx.num_features = features.shape[0]
         if features.shape[0] == 0:
@@ -126,6 +134,86 @@ class QueryAndGroup(nn.Module):
         if self.use_xyz:
             return torch.cat([grouped_xyz, grouped_features], dim=1), idx
         return grouped_features, idx
+
+    def row_maker(self, xyz: torch.Tensor, xyz_batch_cnt: torch.Tensor, new_xyz: torch.Tensor,
+                  new_xyz_batch_cnt: torch.Tensor, features: Optional[torch.Tensor] = None,
+                  first_conv: Optional[nn.Module] = None, skip_empty: bool = False) -> GroupedRows:
+        """The same grouping channels-last, made lazily: rows of M1+M2.. groups of nsample rows
+        [xyz - centre, features] (3 + C channels), all zero for empty balls.
+
+        With `first_conv` (the MLP's leading 1x1 conv) and enough feature channels, the rows are that conv's
+        output instead, computed per point and gathered (`shared_mlp.projected_table`); empty balls then get
+        the conv of zero rows (its bias, or 0). With `skip_empty` (eval: no batch statistics), only the
+        non-empty balls are made (`GroupedRows.keep`); every empty ball has the same rows (`empty_rows`)."""
+        idx, empty = ball_query(self.radius, self.nsample, xyz, xyz_batch_cnt, new_xyz, new_xyz_batch_cnt)
+        if features is None and not self.use_xyz:
+            raise ValueError("QueryAndGroup: features is None and use_xyz is False, nothing to group")
+        global_idx = global_group_index(xyz.shape[0], xyz_batch_cnt, idx, new_xyz_batch_cnt)  # (M, nsample)
+        num_centres, keep, centres = global_idx.shape[0], None, new_xyz
+        if skip_empty and bool(empty.any()):
+            keep = (~empty).nonzero().squeeze(1)  # (K,) the balls that hold points
+            global_idx, centres, empty = global_idx[keep], new_xyz[keep], None
+        if (first_conv is not None and self.use_xyz and features is not None and xyz.shape[0] > 0
+                and should_project(xyz.shape[0], global_idx.numel(), features.shape[1])):
+            table, w_xyz = projected_table(features, first_conv, 3)  # (N, C1), (C1, 3)
+            zero_row = (first_conv.bias if first_conv.bias is not None else table.new_zeros(table.shape[1]))
+            make_rows = _projected_rows(xyz, table, w_xyz, global_idx, centres, empty, zero_row, self.nsample)
+            projected = True
+        else:
+            parts = ([xyz] if self.use_xyz else []) + ([features] if features is not None else [])
+            table = torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]  # (N1+N2.., 3 + C)
+            zero_row = table.new_zeros(table.shape[1])
+            make_rows = _plain_rows(table, global_idx, centres if self.use_xyz else None, empty, self.nsample)
+            projected = False
+        nsample, zero_row = self.nsample, zero_row.to(table.dtype)
+        return GroupedRows(make_rows, global_idx.shape[0], nsample, table.shape[1], projected=projected, fresh=True,
+                           keep=keep, total_groups=num_centres,
+                           empty_rows=lambda: zero_row[None].expand(nsample, -1))
+
+
+def _fill_empty(grouped: torch.Tensor, empty: Optional[torch.Tensor], value: Optional[torch.Tensor]) -> None:
+    """Set the groups of grouped (G, nsample, C) flagged in empty (G,) to value (C,) (None: 0), in place."""
+    if empty is None:
+        return
+    rows = empty.nonzero().squeeze(1)
+    if rows.numel() == 0:
+        return
+    if value is None:
+        grouped.index_fill_(0, rows, 0.0)
+    else:
+        grouped[rows] = value.to(grouped.dtype)
+
+
+def _plain_rows(table: torch.Tensor, global_idx: torch.Tensor, centres: Optional[torch.Tensor],
+                empty: Optional[torch.Tensor], nsample: int) -> RowMaker:
+    """Rows [xyz - centre (when centres is given), features] of groups g0..g1-1; empty groups are zeros."""
+    channels = table.shape[1]
+
+    def make_rows(g0: int, g1: int) -> torch.Tensor:
+        if table.shape[0] == 0:
+            return table.new_zeros(((g1 - g0) * nsample, channels))
+        rows = table.index_select(0, global_idx[g0:g1].reshape(-1))  # ((g1 - g0) * nsample, 3 + C)
+        grouped = rows.view(g1 - g0, nsample, channels)
+        if centres is not None:
+            grouped[:, :, 0:3] -= centres[g0:g1, None, :]
+        _fill_empty(grouped, empty[g0:g1] if empty is not None else None, None)
+        return rows
+    return make_rows
+
+
+def _projected_rows(xyz: torch.Tensor, table: torch.Tensor, w_xyz: torch.Tensor, global_idx: torch.Tensor,
+                    centres: torch.Tensor, empty: Optional[torch.Tensor], zero_row: torch.Tensor,
+                    nsample: int) -> RowMaker:
+    """First-conv outputs table[idx] + (xyz[idx] - centre) @ w_xyz^T of groups g0..g1-1; empty groups get zero_row."""
+    def make_rows(g0: int, g1: int) -> torch.Tensor:
+        rows_idx = global_idx[g0:g1].reshape(-1)
+        offsets = xyz.index_select(0, rows_idx).view(g1 - g0, nsample, 3) - centres[g0:g1, None, :]
+        rows = table.index_select(0, rows_idx)  # (r, C1), bf16 under autocast
+        rows.addmm_(offsets.view(-1, 3).to(rows.dtype), w_xyz.t().to(rows.dtype))
+        _fill_empty(rows.view(g1 - g0, nsample, -1), empty[g0:g1] if empty is not None else None,
+                    zero_row if bool(zero_row.any()) else None)
+        return rows
+    return make_rows
 
 
 class StackFarthestPointSampling(Function):
