@@ -9,8 +9,8 @@
 #   5. print a table shaped like the paper's Table 1 (3D AP R40, moderate mAP, TraIL-Det - scratch) and save
 #      PNGs (bird's-eye views of both models against the ground truth, loss curves, AP bars).
 # The stages are pcdet_trail/engine/quickstart.py; each prints the command it runs, and a line before each
-# stage shows the time spent and the time left. About 15 minutes on 2 idle CPU cores with the defaults; other
-# jobs on the same cores slow it down a lot (PyTorch's 2-thread kernels).
+# stage shows the time spent and the time left. About 10 minutes on 2 idle CPU cores with the defaults
+# (9 min 37 s measured); other jobs on the same cores slow it down a lot (PyTorch's 2-thread kernels).
 #
 #   bash scripts/quickstart.sh
 #

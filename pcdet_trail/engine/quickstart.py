@@ -46,6 +46,7 @@ SEC_PER_FRAME_SIM = 0.8
 SEC_PER_ITER = {"pretrain": 1.0, "finetune": 1.0}
 SEC_PER_EVAL_FRAME = 0.6
 SEC_PER_START = 8.0  # python start-up, imports, model build
+PRIOR_S = 120.0  # weight of the static estimates when rescaling them by the measured speed
 
 
 class QuickstartError(PcdetTrailError):
@@ -82,9 +83,11 @@ class Progress:
         self.measured: List[Tuple[float, float]] = []  # (estimate, actual) of the stages that ran
 
     def time_left(self, index: int) -> float:
-        speed = 1.0
-        if self.measured:
-            speed = sum(a for _, a in self.measured) / max(sum(e for e, _ in self.measured), 1e-6)
+        """Estimates of the stages left x measured speed, the speed shrunk towards 1 by PRIOR_S seconds of
+        estimate: a short first stage (the simulation) says little about the trainings' speed."""
+        actual = sum(a for _, a in self.measured)
+        estimate = sum(e for e, _ in self.measured)
+        speed = (actual + PRIOR_S) / (estimate + PRIOR_S)
         return speed * sum(s.estimate_s for s in self.stages[index:])
 
     def announce(self, index: int, skipped: bool = False) -> None:

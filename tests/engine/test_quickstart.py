@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from pcdet_trail.engine.quickstart import Progress, Stage, ap_table, format_table1, moderate_mean
+from pcdet_trail.engine.quickstart import PRIOR_S, Progress, Stage, _fmt, ap_table, format_table1, moderate_mean
 
 REPO = Path(__file__).resolve().parents[2]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -45,11 +45,15 @@ def test_time_left_rescales_the_estimates_by_the_measured_speed(capsys):
     stages = [Stage(n, n, est, lambda: None) for n, est in (("a", 10.0), ("b", 30.0), ("c", 60.0))]
     progress = Progress(stages, start_time=0.0)
     assert progress.time_left(0) == 100.0
-    progress.measured.append((10.0, 25.0))  # the first stage ran 2.5x slower than estimated
-    assert progress.time_left(1) == pytest.approx(2.5 * 90.0)
+    progress.measured.append((10.0, 25.0))  # a short first stage ran 2.5x slower than estimated
+    speed = (25.0 + PRIOR_S) / (10.0 + PRIOR_S)  # shrunk towards 1: a short stage says little
+    assert 1.0 < speed < 1.2 and progress.time_left(1) == pytest.approx(speed * 90.0)
     progress.announce(1)
     printed = capsys.readouterr().out
-    assert "[quickstart 2/3 |" in printed and "| about 3m45s left] b" in printed
+    assert "[quickstart 2/3 |" in printed and f"| about {_fmt(speed * 90.0)} left] b" in printed
+    progress.measured.append((1000.0, 2500.0))  # a long stage dominates: the speed approaches its own
+    assert progress.time_left(2) == pytest.approx((2525.0 + PRIOR_S) / (1010.0 + PRIOR_S) * 60.0)
+    assert 2.3 < (2525.0 + PRIOR_S) / (1010.0 + PRIOR_S) < 2.5
 
 
 def _numbers(row: str):
