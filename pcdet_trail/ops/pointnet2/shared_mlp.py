@@ -150,7 +150,8 @@ def projected_table(features: torch.Tensor, conv: nn.Module, xyz_channels: int) 
     if weight.shape[1] != xyz_channels + features.shape[1]:
         raise ValueError(f"shared MLP: the first conv takes {weight.shape[1]} channels, the grouping gives "
                          f"{xyz_channels} + {features.shape[1]}")
-    return F.linear(features, weight[:, xyz_channels:], conv.bias), weight[:, :xyz_channels]
+    table = F.linear(features, weight[:, xyz_channels:], conv.bias)  # bf16 under CPU autocast
+    return table, weight[:, :xyz_channels].to(table.dtype)
 
 
 def pool_rows(features: torch.Tensor, group_size: int, pool_method: Optional[str]) -> torch.Tensor:

@@ -215,7 +215,7 @@ class QueryAndGroup(nn.Module):
                 rows_idx = flat_idx[g0:g1].reshape(-1)
                 offsets_xyz = points.index_select(0, rows_idx).view(g1 - g0, nsample, 3) - centres[g0:g1, None, :]
                 rows = table.index_select(0, rows_idx)  # ((g1 - g0) * nsample, C1)
-                return rows.addmm_(offsets_xyz.view(-1, 3).to(rows.dtype), w_xyz.t().to(rows.dtype))  # bf16 rows under autocast
+                return rows.addmm_(offsets_xyz.view(-1, 3).to(rows.dtype), w_xyz.t())  # rows: bf16 under autocast
             return GroupedRows(make_projected, flat_idx.shape[0], nsample, table.shape[1], projected=True, fresh=True)
 
         table = row_table(xyz, features_cl, self.use_xyz)  # (B * N, 3 + C)

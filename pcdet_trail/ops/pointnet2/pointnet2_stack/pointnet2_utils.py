@@ -209,7 +209,7 @@ def _projected_rows(xyz: torch.Tensor, table: torch.Tensor, w_xyz: torch.Tensor,
         rows_idx = global_idx[g0:g1].reshape(-1)
         offsets = xyz.index_select(0, rows_idx).view(g1 - g0, nsample, 3) - centres[g0:g1, None, :]
         rows = table.index_select(0, rows_idx)  # (r, C1), bf16 under autocast
-        rows.addmm_(offsets.view(-1, 3).to(rows.dtype), w_xyz.t().to(rows.dtype))
+        rows.addmm_(offsets.view(-1, 3).to(rows.dtype), w_xyz.t())
         _fill_empty(rows.view(g1 - g0, nsample, -1), empty[g0:g1] if empty is not None else None,
                     zero_row if bool(zero_row.any()) else None)
         return rows
