@@ -8,10 +8,16 @@ it also runs the paper's Table 3 axes: k = 5 / 7 / 10 (`DESCRIPTOR.K`), multi-he
 (`MAE.NUM_HEADS 1`) and R-TraIL (`DESCRIPTOR.RING_RESTRICTED True`).
 
 Detectors: SECOND (cfgs/kitti_models/second_tiny.yaml, pre-trained with cfgs/trail_models/second_tiny_kitti.yaml
-on the Waymo-format set; the default, sized for a night on 2 cores) and, with `--detectors second pointrcnn`,
-PointRCNN (cfgs/kitti_models/pointrcnn.yaml + cfgs/trail_models/pointrcnn_kitti.yaml, when those cfgs and the
-detector exist; about 15x SECOND-tiny's cost per iteration on a CPU, so about two days more at the same sizes).
+on the Waymo-format set; the default, sized for a night on 2 cores) and, with `--detectors pointrcnn` (or
+`second pointrcnn`), PointRCNN (cfgs/kitti_models/pointrcnn_tiny.yaml + cfgs/trail_models/pointrcnn_tiny_kitti.yaml:
+4096 points, half widths; roughly 2x SECOND-tiny's cost per step on a CPU, so a second, longer night).
 The run list and a time estimate are printed first (`--dry_run` stops there).
+
+Schedule: every fine-tune takes the same number of optimiser steps (`--finetune_iters`, default 800) whatever the
+label ratio, so 20 % of the frames are seen 5x as often as 100 % (epochs = ceil(steps / steps per epoch)); the
+comparison is then about labels, not about optimisation length. `--finetune_epochs N` instead gives every ratio
+N epochs (OpenPCDet's usual protocol: fewer steps with fewer labels). `--jobs 2` runs two trainings at a time with
+one thread each (~1.5x the throughput of one 2-thread run on 2 cores: the sparse kernels are serial).
 
 Seeds: fine-tuning seed s seeds python / numpy / torch before `scripts/train.py` (initialisation, data order,
 augmentation) and picks the labelled subset (`LABEL_RATIO_SEED s`); each pre-training variant is run once
@@ -28,13 +34,16 @@ killed half-way resumes from its newest checkpoint (scripts/train.py's auto-resu
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
 import shlex
 import subprocess
 import sys
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -50,7 +59,7 @@ CLASSES = ("Car", "Pedestrian", "Cyclist")
 DETECTORS = {
     "second": ("cfgs/kitti_models/second_tiny.yaml", "cfgs/trail_models/second_tiny_kitti.yaml",
                "pcdet_trail/models/detectors/second_net.py"),
-    "pointrcnn": ("cfgs/kitti_models/pointrcnn.yaml", "cfgs/trail_models/pointrcnn_kitti.yaml",
+    "pointrcnn": ("cfgs/kitti_models/pointrcnn_tiny.yaml", "cfgs/trail_models/pointrcnn_tiny_kitti.yaml",
                   "pcdet_trail/models/detectors/pointrcnn.py"),
 }
 # pre-training variant -> --set overrides of MODEL.TRAIL (None: fine-tune from scratch)
@@ -63,9 +72,13 @@ VARIANTS: Dict[str, Optional[List[str]]] = {
     "trail_single_head": ["MODEL.TRAIL.MAE.NUM_HEADS", "1"],
     "trail_r_trail": ["MODEL.TRAIL.DESCRIPTOR.RING_RESTRICTED", "True"],
 }
-# Rough seconds per training iteration (batch 2) on 2 idle cores, for the time estimate printed before a run:
-# SECOND-tiny ~1 s (README); PointRCNN measured 15x SECOND-tiny's CPU time per iteration (36 vs 2.4 s, 1 thread).
-SEC_PER_ITER = {"second": 1.0, "pointrcnn": 15.0}
+# Rough seconds per training step (batch 2) on 2 idle cores, for the time estimate printed before a run:
+# SECOND-tiny ~1 s (0.7 steps/s per job with --jobs 2); PointRCNN-tiny ~2 s (1.4 s for a batch of 1 at 1 thread
+# on a loaded machine in the smoke run, 2026-12-18).
+SEC_PER_ITER = {"second": 1.0, "pointrcnn": 2.0}
+CORES = os.cpu_count() or 1
+# throughput of 2 single-threaded jobs over one 2-thread job (the numba sparse kernels are serial)
+PARALLEL_SPEEDUP = 1.5
 MAIN_VARIANTS = ("scratch", "proposalcontrast", "trail")
 ABLATION_VARIANTS = ("trail_k5", "trail", "trail_k10", "trail_single_head", "trail_r_trail")
 LABELS = {"scratch": "Scratch", "proposalcontrast": "ProposalContrast-style (TraIL off)", "trail": "TraIL-Det (k=7)",
@@ -79,15 +92,25 @@ class Sizes:
     frames_per_sequence: int
     kitti_frames: int
     pretrain_epochs: int
-    finetune_epochs: int
+    finetune_epochs: int  # used when finetune_iters is None
     batch: int
+    finetune_iters: Optional[int] = None  # the same optimiser steps at every label ratio (epochs = ceil(iters / steps per epoch))
+
+    def finetune_epochs_for(self, ratio: float) -> int:
+        """Fine-tuning epochs at `ratio`: `finetune_epochs`, or enough epochs for `finetune_iters` steps."""
+        if self.finetune_iters is None:
+            return self.finetune_epochs
+        frames = min(self.kitti_frames // 2, max(1, round(ratio * (self.kitti_frames // 2))))
+        steps_per_epoch = max(1, -(-frames // self.batch))
+        return max(1, -(-self.finetune_iters // steps_per_epoch))
 
 
-# A night on 2 idle cores for SECOND (estimate from ~1 s per fine-tuning iteration at batch 2): per seed and
-# method 20 / 50 / 100 % = 120 / 300 / 600 iterations (~17 min), x 9, + 12 ablation runs at 20 %, + 6
-# pre-trainings of 250 iterations.
-FULL = Sizes(waymo_frames=100, frames_per_sequence=20, kitti_frames=80, pretrain_epochs=5, finetune_epochs=30,
-             batch=2)
+# A night on 2 idle cores for SECOND (`--jobs 2`, ~0.7 steps/s each): 800 fine-tuning steps at every label ratio
+# (a probe, 2026-12-18: scratch at 100 % of the 40 training frames reached 55.5 moderate mAP after 800 steps; the
+# previous 30 epochs = 120 steps at 20 % reached 0), x 39 runs (27 main + 12 Table-3 runs at 20 %) ~ 6.2 h, + 6
+# pre-trainings of 10 epochs on the Waymo-format training sequences, + evaluation: ~7.5 h.
+FULL = Sizes(waymo_frames=200, frames_per_sequence=20, kitti_frames=80, pretrain_epochs=10, finetune_epochs=30,
+             batch=2, finetune_iters=800)
 SMOKE = Sizes(waymo_frames=4, frames_per_sequence=2, kitti_frames=8, pretrain_epochs=1, finetune_epochs=1, batch=2)
 
 
@@ -95,14 +118,18 @@ def _cmd_text(cmd: Sequence) -> str:
     return " ".join(shlex.quote(str(c)) for c in cmd)
 
 
-def _run(cmd: Sequence, log_file: Path) -> None:
-    """Run `cmd` in the repo root, output appended to `log_file`; raise with its tail on failure."""
+def _run(cmd: Sequence, log_file: Path, threads: Optional[int] = None) -> None:
+    """Run `cmd` in the repo root, output appended to `log_file`; raise with its tail on failure.
+    `threads`: OMP_NUM_THREADS for the child (parallel jobs split the cores), unless the caller set it."""
     log_file.parent.mkdir(parents=True, exist_ok=True)
     print(f"$ {_cmd_text(cmd)}   (log: {log_file})", flush=True)
+    env = dict(os.environ)
+    if threads is not None and not env.get("OMP_NUM_THREADS", "").strip():
+        env["OMP_NUM_THREADS"] = str(threads)
     with open(log_file, "a") as log:
         log.write(f"\n$ {_cmd_text(cmd)}\n")
         log.flush()
-        proc = subprocess.run([str(c) for c in cmd], cwd=str(REPO), stdout=log, stderr=subprocess.STDOUT)
+        proc = subprocess.run([str(c) for c in cmd], cwd=str(REPO), stdout=log, stderr=subprocess.STDOUT, env=env)
     if proc.returncode != 0:
         tail = log_file.read_text(errors="replace").splitlines()[-15:]
         raise SystemExit(f"label_efficiency: error: command failed (exit {proc.returncode}): {_cmd_text(cmd)}\n"
@@ -124,15 +151,24 @@ def seeded_train(seed: int, train_args: List[str]) -> int:
 class Benchmark:
     def __init__(self, args: argparse.Namespace):
         self.args = args
-        self.sizes = SMOKE if args.smoke else FULL
+        self.sizes = dataclasses.replace(SMOKE if args.smoke else FULL)  # a copy: the options below change it
         if args.finetune_epochs:
             self.sizes.finetune_epochs = args.finetune_epochs
+            self.sizes.finetune_iters = None
+        if args.finetune_iters:
+            self.sizes.finetune_iters = args.finetune_iters
+        if args.kitti_frames:
+            self.sizes.kitti_frames = args.kitti_frames
+        if args.waymo_frames:
+            self.sizes.waymo_frames = args.waymo_frames
         if args.pretrain_epochs:
             self.sizes.pretrain_epochs = args.pretrain_epochs
         self.out = Path(args.out).resolve()
         self.waymo = self.out / "data" / "sim_waymo"
         self.kitti = self.out / "data" / "sim_kitti"
         self.py = sys.executable
+        # parallel jobs split the cores between them (each child's OMP_NUM_THREADS); one job: train.py's default
+        self.threads = max(1, CORES // args.jobs) if args.jobs > 1 else None
 
     # -- what runs
     def detectors(self) -> List[str]:
@@ -143,9 +179,13 @@ class Benchmark:
         return found
 
     def finetune_runs(self, detector: str) -> List[Tuple[str, float, int]]:
-        runs = [(v, r, s) for v in MAIN_VARIANTS for r in self.args.ratios for s in self.args.seeds]
-        runs += [(v, 0.2, s) for v in self.args.ablations if v != "trail" for s in self.args.seeds
-                 if 0.2 in self.args.ratios]
+        """(variant, ratio, seed), seed-major: a run killed half-way has finished whole seeds first."""
+        runs = []
+        for s in self.args.seeds:
+            for r in self.args.ratios:
+                runs += [(v, r, s) for v in MAIN_VARIANTS]
+                if r == 0.2:
+                    runs += [(v, r, s) for v in self.args.ablations if v != "trail"]
         return runs
 
     def pretrain_variants(self, detector: str) -> List[str]:
@@ -155,10 +195,12 @@ class Benchmark:
         """Training iterations of the detector's runs x SEC_PER_ITER (evaluation and start-up not counted)."""
         s, n_train = self.sizes, self.sizes.kitti_frames // 2
         per_epoch = lambda frames: max(1, -(-frames // s.batch))  # noqa: E731  (ceil)
-        iters = sum(per_epoch(min(n_train, max(1, round(r * n_train)))) * s.finetune_epochs
+        iters = sum(per_epoch(min(n_train, max(1, round(r * n_train)))) * s.finetune_epochs_for(r)
                     for _, r, _ in self.finetune_runs(detector))
         iters += len(self.pretrain_variants(detector)) * per_epoch(s.waymo_frames) * s.pretrain_epochs
-        return iters * SEC_PER_ITER[detector] / 3600
+        parallel = min(self.args.jobs, CORES) if self.args.jobs > 1 else 1
+        speedup = 1.0 if parallel == 1 else PARALLEL_SPEEDUP * parallel / 2
+        return iters * SEC_PER_ITER[detector] / speedup / 3600
 
     # -- data
     def simulate(self) -> None:
@@ -173,14 +215,15 @@ class Benchmark:
                   "--seed", seed, "--create_infos", *extra], self.out / "logs" / f"simulate_{fmt}.log")
             (root / ".stamp").write_text(stamp)
 
-    def waymo_pretrain_cfg(self, detector: str) -> Path:
-        """A TrailPretrain cfg of the detector's backbone reading the Waymo-format set: the KITTI pre-training
-        cfg with OpenPCDet's waymo_dataset.yaml as its DATA_CONFIG base, Waymo's class names (labels are never
-        read), KITTI's 4 point features (x, y, z,
-        intensity: the first conv of the backbone keeps its shape), its voxel processor and TRAIL_VIEWS, and a z
-        range shifted to Waymo's vehicle frame (road at z = 0 instead of -1.73 m: +1.7 m, same grid)."""
-        import yaml
-
+    def waymo_pretrain_data_cfg(self, detector: str) -> Dict:
+        """DATA_CONFIG of a TrailPretrain cfg of the detector's backbone reading the Waymo-format set: the KITTI
+        pre-training cfg with OpenPCDet's waymo_dataset.yaml as its base, KITTI's 4 point features (x, y, z,
+        intensity: the first conv of the backbone keeps its shape), its processors and TRAIL_VIEWS, and a z
+        range shifted to Waymo's vehicle frame (road at z = 0 instead of -1.73 m: +1.7 m, same grid).
+        `--pretrain_voxels finetune` (the default) then takes the fine-tuning cfg's voxel size, points per voxel,
+        voxel cap and sampled point count, so the backbone's filters learn at the scale they are fine-tuned at
+        (as in the paper, where pre-training and fine-tuning share the detector's cfg); `cfg` keeps the
+        pre-training cfg's own (second_tiny_kitti.yaml: 0.2 m x/y voxels, half the fine-tuning resolution)."""
         from pcdet_trail.config import cfg_from_yaml_file
         from easydict import EasyDict
 
@@ -195,12 +238,35 @@ class Benchmark:
                                            "src_feature_list": ["x", "y", "z", "intensity", "elongation"]},
                 "DATA_PROCESSOR": _plain(base.DATA_CONFIG.DATA_PROCESSOR),
                 "TRAIL_VIEWS": _plain(base.DATA_CONFIG.TRAIL_VIEWS)}
+        if self.args.pretrain_voxels == "finetune":
+            finetune = cfg_from_yaml_file(DETECTORS[detector][0], EasyDict())
+            data["DATA_PROCESSOR"] = _processors_like(data["DATA_PROCESSOR"],
+                                                      _plain(finetune.DATA_CONFIG.DATA_PROCESSOR))
+        return data
+
+    def waymo_pretrain_cfg(self, detector: str) -> Path:
+        """The pre-training cfg file (`waymo_pretrain_data_cfg`, Waymo's class names: labels are never read)."""
+        import yaml
+
         path = self.out / "cfgs" / f"{detector}_trail_waymo.yaml"
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(yaml.safe_dump({"_BASE_CONFIG_": str(REPO / DETECTORS[detector][1]),
-                                        "CLASS_NAMES": ["Vehicle", "Pedestrian", "Cyclist"],  # unused: no labels
-                                        "DATA_CONFIG": data}, sort_keys=False))
+        _atomic_write(path, yaml.safe_dump({"_BASE_CONFIG_": str(REPO / DETECTORS[detector][1]),
+                                            "CLASS_NAMES": ["Vehicle", "Pedestrian", "Cyclist"],
+                                            "DATA_CONFIG": self.waymo_pretrain_data_cfg(detector)}, sort_keys=False))
         return path
+
+    def _check_pretrain_cfg(self, detector: str, out_dir: Path) -> None:
+        """A finished pre-training is reused only if it was made with the DATA_CONFIG this invocation would use."""
+        import yaml
+
+        used = out_dir / f"{detector}_trail_waymo.yaml"  # train.py copies its cfg into the output folder
+        if not used.is_file():
+            return
+        stored = (yaml.safe_load(used.read_text()) or {}).get("DATA_CONFIG")
+        if stored != _plain(self.waymo_pretrain_data_cfg(detector)):
+            raise SystemExit(f"label_efficiency: error: {out_dir} was pre-trained with another DATA_CONFIG than "
+                             f"this invocation's (--pretrain_voxels {self.args.pretrain_voxels}, see {used}); "
+                             f"use another --out or the options it was made with")
 
     # -- runs
     def _train_args(self, cfg_file, out_dir: Path, epochs: int, sets: Sequence, extra: Sequence = ()) -> List[str]:
@@ -212,22 +278,24 @@ class Benchmark:
         out_dir = self.out / "runs" / detector / f"pretrain_{variant}"
         ckpt = out_dir / "ckpt" / f"checkpoint_epoch_{self.sizes.pretrain_epochs}.pth"
         if ckpt.is_file():
+            self._check_pretrain_cfg(detector, out_dir)
             return ckpt
         args = self._train_args(self.waymo_pretrain_cfg(detector), out_dir, self.sizes.pretrain_epochs,
                                 ["DATA_CONFIG.DATA_PATH", self.waymo, *VARIANTS[variant]])
-        _run([self.py, __file__, "--seeded_train", "0", "--", *args], out_dir / "run.log")
+        _run([self.py, __file__, "--seeded_train", "0", "--", *args], out_dir / "run.log", self.threads)
         return ckpt
 
     def finetune(self, detector: str, variant: str, ratio: float, seed: int) -> Path:
         out_dir = self.out / "runs" / detector / f"finetune_{variant}_r{int(round(ratio * 100))}_s{seed}"
-        result = out_dir / "eval" / "eval_with_train" / f"epoch_{self.sizes.finetune_epochs}" / "val" / "result.txt"
+        epochs = self.sizes.finetune_epochs_for(ratio)
+        result = out_dir / "eval" / "eval_with_train" / f"epoch_{epochs}" / "val" / "result.txt"
         if result.is_file():
             return result
         extra = [] if VARIANTS[variant] is None else ["--pretrained_model", self.pretrain(detector, variant)]
-        args = self._train_args(DETECTORS[detector][0], out_dir, self.sizes.finetune_epochs,
+        args = self._train_args(DETECTORS[detector][0], out_dir, epochs,
                                 ["DATA_CONFIG.DATA_PATH", self.kitti, "DATA_CONFIG.LABEL_RATIO", ratio,
                                  "DATA_CONFIG.LABEL_RATIO_SEED", seed], extra)
-        _run([self.py, __file__, "--seeded_train", seed, "--", *args], out_dir / "run.log")
+        _run([self.py, __file__, "--seeded_train", seed, "--", *args], out_dir / "run.log", self.threads)
         return result
 
     # -- the whole thing
@@ -248,19 +316,44 @@ class Benchmark:
         self.simulate()
         self._save_wall(t0)
         results: Dict = {}
-        done = 0
-        for d, runs in plan.items():
-            for v, r, s in runs:
-                done += 1
-                t = time.time()
-                print(f"[label_efficiency {done}/{total} | {(t - t0) / 60:.1f} min] {d} {v} {r:.0%} seed {s}",
-                      flush=True)
-                result = self.finetune(d, v, r, s)
-                results.setdefault(d, {}).setdefault(v, {}).setdefault(r, {})[s] = _moderate_map(result)
+        jobs = [(d, v, r, s) for d, runs in plan.items() for v, r, s in runs]
+        pretrains = [(d, v) for d in dets for v in self.pretrain_variants(d)]
+        counter = iter(range(1, total + 1))
+        lock = threading.Lock()
+
+        def finetune(job: Tuple[str, str, float, int]) -> None:
+            d, v, r, s = job
+            with lock:
+                print(f"[label_efficiency {next(counter)}/{total} | {(time.time() - t0) / 60:.1f} min] {d} {v} "
+                      f"{r:.0%} seed {s}", flush=True)
+            m_ap = _moderate_map(self.finetune(d, v, r, s))
+            with lock:
+                results.setdefault(d, {}).setdefault(v, {}).setdefault(r, {})[s] = m_ap
                 self._save_wall(t0)
+
+        self._parallel(lambda p: self.pretrain(*p), pretrains)  # every fine-tune's checkpoint first
+        self._parallel(finetune, jobs)
+        results = {d: {v: {r: dict(sorted(by_s.items())) for r, by_s in sorted(by_r.items())}
+                       for v, by_r in by_v.items()} for d, by_v in results.items()}
         (self.out / "results.json").write_text(json.dumps(_jsonable(results), indent=2))
         self.report(results, self._save_wall(t0), time.time() - t0)
         return results
+
+    def _parallel(self, fn, items: Sequence) -> None:
+        """fn(item) for every item, `--jobs` at a time (in order when 1); the first failure stops the rest."""
+        if self.args.jobs <= 1:
+            for item in items:
+                fn(item)
+            return
+        with ThreadPoolExecutor(max_workers=self.args.jobs) as pool:
+            futures = [pool.submit(fn, item) for item in items]
+            try:
+                for f in futures:
+                    f.result()
+            except BaseException:
+                for f in futures:
+                    f.cancel()
+                raise
 
     def _save_wall(self, t0: float) -> float:
         """Wall seconds over every invocation (a resumed run adds to the killed ones); returns the total."""
@@ -281,7 +374,7 @@ class Benchmark:
               f"{this_wall / 60:.1f} min)  ",
               f"Sizes: {self.sizes.waymo_frames} Waymo-format frames for pre-training "
               f"({self.sizes.pretrain_epochs} epochs), {self.sizes.kitti_frames} KITTI-format frames (half train, "
-              f"half val) for fine-tuning ({self.sizes.finetune_epochs} epochs), batch {self.sizes.batch}; seeds "
+              f"half val) for fine-tuning ({self._schedule_text()}), batch {self.sizes.batch}; seeds "
               f"{list(self.args.seeds)}. Metric: moderate mAP, 3D AP R40 over {', '.join(CLASSES)} on the val half, "
               f"mean ± std over seeds.", ""]
         for det, by_variant in results.items():
@@ -312,6 +405,12 @@ class Benchmark:
             f.write(text + "\n")
         print(f"[label_efficiency] appended to {bench_md}", flush=True)
 
+    def _schedule_text(self) -> str:
+        if self.sizes.finetune_iters is None:
+            return f"{self.sizes.finetune_epochs} epochs at every label ratio"
+        epochs = ", ".join(f"{r:.0%}: {self.sizes.finetune_epochs_for(r)}" for r in self.args.ratios)
+        return f"{self.sizes.finetune_iters} optimiser steps at every label ratio, i.e. epochs {epochs}"
+
     def plot(self, det: str, by_variant: Dict) -> Path:
         import matplotlib
 
@@ -339,6 +438,27 @@ class Benchmark:
         finally:
             plt.close(fig)
         return path
+
+
+def _processors_like(processors: List[Dict], reference: List[Dict]) -> List[Dict]:
+    """`processors` with the voxel / point-sampling sizes of the same-named processors in `reference`."""
+    sizes = {"transform_points_to_voxels": ("VOXEL_SIZE", "MAX_POINTS_PER_VOXEL", "MAX_NUMBER_OF_VOXELS"),
+             "sample_points": ("NUM_POINTS",)}
+    by_name = {p["NAME"]: p for p in reference}
+    out = []
+    for proc in processors:
+        proc = dict(proc)
+        for key in sizes.get(proc["NAME"], ()):
+            if proc["NAME"] in by_name and key in by_name[proc["NAME"]]:
+                proc[key] = by_name[proc["NAME"]][key]
+        out.append(proc)
+    return out
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 def _plain(value):
@@ -372,7 +492,10 @@ def _std(by_seed: Optional[Dict]) -> float:
 
 def _mean_std(by_seed: Optional[Dict]) -> str:
     m = _mean(by_seed)
-    return "n/a" if m is None else f"{m:.2f} ± {_std(by_seed):.2f} (n={len(_values(by_seed))})"
+    if m is None:
+        return "n/a"
+    n = len(_values(by_seed))
+    return f"{m:.2f} (n=1)" if n == 1 else f"{m:.2f} ± {_std(by_seed):.2f} (n={n})"  # no spread from one seed
 
 
 def _jsonable(results: Dict) -> Dict:
@@ -404,11 +527,22 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="default 0 1 2 (--smoke: 0 1)")
     p.add_argument("--ratios", type=float, nargs="+", default=None, help="default 0.2 0.5 1.0 (--smoke: 0.2 1.0)")
     p.add_argument("--detectors", nargs="+", default=None, choices=sorted(DETECTORS),
-                   help="default second (a night); pointrcnn adds about two days at these sizes")
+                   help="default second (a night); pointrcnn (the tiny cfg) about twice as long")
     p.add_argument("--ablations", nargs="*", default=list(ABLATION_VARIANTS), choices=list(ABLATION_VARIANTS),
                    help="Table-3 variants run at 20 %% (default all; none: --ablations)")
     p.add_argument("--pretrain_epochs", type=int, default=None)
     p.add_argument("--finetune_epochs", type=int, default=None)
+    p.add_argument("--finetune_iters", type=int, default=None,
+                   help="optimiser steps per fine-tuning run at every label ratio (epochs follow); the default sizes "
+                        "use this")
+    p.add_argument("--kitti_frames", type=int, default=None, help="KITTI-format frames simulated (half train, half val)")
+    p.add_argument("--waymo_frames", type=int, default=None, help="Waymo-format frames simulated for pre-training")
+    p.add_argument("--jobs", type=int, default=min(2, CORES),
+                   help="runs at a time, the cores split between them (default 2, 1 on a 1-core machine: on 2 cores "
+                        "two 1-thread runs are ~1.5x faster than one 2-thread run)")
+    p.add_argument("--pretrain_voxels", choices=("finetune", "cfg"), default="finetune",
+                   help="pre-training voxel size / voxel cap / sampled points: the fine-tuning cfg's (default) or the "
+                        "pre-training cfg's own (second_tiny_kitti.yaml: 0.2 m x/y voxels)")
     p.add_argument("--workers", type=int, default=0)
     p.add_argument("--benchmarks_md", default=None,
                    help="markdown file appended to (default BENCHMARKS.md; --smoke: <out>/BENCHMARKS.md)")
@@ -423,6 +557,10 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     for r in args.ratios:
         if not 0.0 < r <= 1.0:
             p.error(f"--ratios: {r} is not in (0, 1]")
+    for key in ("jobs", "finetune_iters", "finetune_epochs", "pretrain_epochs", "kitti_frames", "waymo_frames"):
+        value = getattr(args, key)
+        if value is not None and value < 1:
+            p.error(f"--{key}: expected a positive integer, got {value}")
     return args
 
 

@@ -89,7 +89,9 @@ def sinkhorn(scores: torch.Tensor, epsilon: float = 0.03, iterations: int = 3) -
     Q = exp(scores / eps)^T (K x B) normalised to total 1; `iterations` times: rows divided by their
     sums and by K, columns by their sums and by B; finally multiplied by B and transposed. B counts the
     rows of every process (sums are all-reduced when torch.distributed is initialised). The global
-    maximum is subtracted before exp (a constant factor that the first normalisation removes).
+    maximum is subtracted before exp (a constant factor that the first normalisation removes). A prototype
+    (row) or sample (column) whose exp all underflow to 0 (scores spread by more than ~100 * eps, which
+    cosine scores in [-1, 1] at eps 0.03 never are) keeps 0 instead of dividing 0 by 0.
     """
     if scores.ndim != 2:
         raise ValueError(f"scores: expected a tensor of shape (B, K), got {tuple(scores.shape)}")
@@ -104,10 +106,11 @@ def sinkhorn(scores: torch.Tensor, epsilon: float = 0.03, iterations: int = 3) -
     num_clusters = q.shape[0]
     total_rows = _all_reduce_sum(torch.tensor(float(q.shape[1]), device=q.device))
     q /= _all_reduce_sum(q.sum())
+    tiny = torch.finfo(q.dtype).tiny
     for _ in range(iterations):
-        q /= _all_reduce_sum(q.sum(dim=1, keepdim=True))
+        q /= _all_reduce_sum(q.sum(dim=1, keepdim=True)).clamp_min(tiny)
         q /= num_clusters
-        q /= q.sum(dim=0, keepdim=True)
+        q /= q.sum(dim=0, keepdim=True).clamp_min(tiny)
         q /= total_rows
     return (q * total_rows).t()
 

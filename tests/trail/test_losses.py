@@ -105,7 +105,17 @@ def test_ics_crafted_case_by_hand():
     assert abs(got.item() - expected) < 1e-5
 
 
+def test_sinkhorn_stays_finite_when_a_prototype_underflows():
+    """Scores spread far beyond [-1, 1]: exp((s - max) / eps) of a whole prototype row is 0 in float32."""
+    scores = torch.tensor([[10.0, 0.0, -10.0], [9.0, 1.0, -10.0]])
+    q = sinkhorn(scores, epsilon=0.03, iterations=3)
+    assert torch.isfinite(q).all()
+    torch.testing.assert_close(q.sum(dim=1), torch.ones(2))
+    assert (q[:, 2] == 0).all()  # the underflowed prototype keeps no mass
+
+
 def test_ics_gradient_only_through_predictions():
+    torch.manual_seed(0)
     s1 = torch.randn(8, 4, requires_grad=True)
     s2 = torch.randn(8, 4, requires_grad=True)
     ics_loss(s1, s2).backward()

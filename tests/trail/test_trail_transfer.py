@@ -109,3 +109,21 @@ def test_transfer_report_names_shape_mismatches():
     assert report == {"taken": ["c.bias"], "adapted": ["a.weight"], "not_in_model": ["trail_x"],
                       "shape_mismatch": ["b.weight"]}
     assert out["a.weight"].shape == (4, 4) and out["b.weight"].shape == (3, 3)
+
+
+@pytest.mark.parametrize("trail_cfg,finetune_cfg_name", [
+    ("trail_models/second_tiny_kitti.yaml", "kitti_models/second_tiny.yaml"),
+    ("trail_models/pointrcnn_tiny_kitti.yaml", "kitti_models/pointrcnn_tiny.yaml"),
+    ("trail_models/pointrcnn_kitti.yaml", "kitti_models/pointrcnn.yaml"),
+])
+def test_pretraining_cfg_backbone_has_the_fine_tuning_shapes(kitti_root, trail_cfg, finetune_cfg_name):
+    """The shipped pre-training cfgs (the label-efficiency benchmark's pairs) build every backbone tensor of their
+    fine-tuning detector with its shape, so `--pretrained_model` takes them all."""
+    pre_cfg, ft_cfg = load_cfg(ROOT_DIR / "cfgs" / trail_cfg), load_cfg(ROOT_DIR / "cfgs" / finetune_cfg_name)
+    pre_data, _ = make_dataset(pre_cfg.DATA_CONFIG, kitti_root, pre_cfg.CLASS_NAMES, training=False)
+    ft_data, _ = make_dataset(ft_cfg.DATA_CONFIG, kitti_root, ft_cfg.CLASS_NAMES, training=False)
+    pre = build_network(pre_cfg.MODEL, len(pre_cfg.CLASS_NAMES), pre_data).state_dict()
+    ft = build_network(ft_cfg.MODEL, len(ft_cfg.CLASS_NAMES), ft_data).state_dict()
+    backbone = [k for k in ft if k.startswith(BACKBONE_MODULES)]
+    assert backbone
+    assert {k: tuple(ft[k].shape) for k in backbone} == {k: tuple(pre[k].shape) for k in backbone if k in pre}

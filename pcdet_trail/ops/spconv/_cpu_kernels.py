@@ -1,7 +1,9 @@
 """numba CPU kernels: rule books (open-addressing hash tables over linear site keys) and the compute.
 
 Serial loops on purpose: the pairs and their order must be the same at any thread count, and
-they match the torch path of `rulebook.py` exactly (same sites, same order).
+they match the torch path of `rulebook.py` exactly (same sites, same order). The one parallel kernel,
+`move_rows_parallel`, splits its scatter-add by output row (each row's additions in pair order) and
+its gathers by pair, so its result does not depend on the thread count either.
 """
 from __future__ import annotations
 
@@ -11,7 +13,10 @@ from typing import List, Sequence, Tuple
 import numpy as np
 import torch
 
+from .. import _numba
 from .._numba import njit
+
+prange = _numba.numba.prange if _numba.AVAILABLE else range
 
 _EMPTY = np.int64(-1)
 _FIB = np.uint64(11400714819323198485)  # 2**64 / golden ratio, Fibonacci hashing
@@ -319,3 +324,98 @@ def scatter_add_rows(y, rows, start, end, out):
         y_row = y[p - start]
         for c in range(out_row.shape[0]):
             out_row[c] += y_row[c]
+
+
+@njit(cache=True, fastmath=_FASTMATH)
+def conv_grads(x, g, w_t, src, dst, ptr, grad_x, gw, want_x, want_w):
+    """Both gradients of out[dst[p]] += x[src[p]] @ w[k] in one walk over the pairs (narrow layers).
+
+    grad_x[src[p]] += g[dst[p]] @ w_t[k] when `want_x`, gw[k] += x[src[p]]^T g[dst[p]] when `want_w`;
+    x (N, Ci), g (M, Co), w_t (K, Co, Ci) (the weight transposed), gw (K, Ci, Co). Each g row is gathered
+    once for both products. Four pairs at a time, with the summation order of `gather_gemm_scatter`
+    (grad_x) and `weight_grad` (gw), so the results equal those two kernels run one after the other.
+    """
+    c_out, c_in = w_t.shape[1], w_t.shape[2]
+    acc = np.empty((4, c_in), dtype=grad_x.dtype)
+    for k in range(w_t.shape[0]):
+        wt_k, gw_k = w_t[k], gw[k]
+        p, end = ptr[k], ptr[k + 1]
+        while p + 4 <= end:
+            i0, i1, i2, i3 = src[p], src[p + 1], src[p + 2], src[p + 3]
+            g0, g1, g2, g3 = g[dst[p]], g[dst[p + 1]], g[dst[p + 2]], g[dst[p + 3]]
+            if want_x:
+                acc[:] = 0
+                for co in range(c_out):
+                    v0, v1, v2, v3 = g0[co], g1[co], g2[co], g3[co]
+                    wt_row = wt_k[co]
+                    for ci in range(c_in):
+                        wv = wt_row[ci]
+                        acc[0, ci] += v0 * wv
+                        acc[1, ci] += v1 * wv
+                        acc[2, ci] += v2 * wv
+                        acc[3, ci] += v3 * wv
+                for j in range(4):
+                    gx_row = grad_x[src[p + j]]
+                    for ci in range(c_in):
+                        gx_row[ci] += acc[j, ci]
+            if want_w:
+                for ci in range(c_in):
+                    x0, x1, x2, x3 = x[i0, ci], x[i1, ci], x[i2, ci], x[i3, ci]
+                    gw_row = gw_k[ci]
+                    for co in range(c_out):
+                        gw_row[co] += x0 * g0[co] + x1 * g1[co] + x2 * g2[co] + x3 * g3[co]
+            p += 4
+        while p < end:  # the last 0-3 pairs of this offset
+            i0 = src[p]
+            g0 = g[dst[p]]
+            if want_x:
+                acc[0] = 0
+                for co in range(c_out):
+                    v0 = g0[co]
+                    wt_row = wt_k[co]
+                    for ci in range(c_in):
+                        acc[0, ci] += v0 * wt_row[ci]
+                gx_row = grad_x[i0]
+                for ci in range(c_in):
+                    gx_row[ci] += acc[0, ci]
+            if want_w:
+                x_row = x[i0]
+                for ci in range(c_in):
+                    xv = x_row[ci]
+                    gw_row = gw_k[ci]
+                    for co in range(c_out):
+                        gw_row[co] += xv * g0[co]
+            p += 1
+
+
+@njit(cache=True, parallel=True)
+def move_rows_parallel(y, y_rows, y_start, y_end, out, x, x_rows, x_start, x_end, x_buf, g, g_rows, g_start,
+                       g_end, g_buf, num_parts):
+    """One parallel region for the row moves between two GEMMs of the wide layers:
+    out[y_rows[y_start + j]] += y[j] (a scatter-add, as `scatter_add_rows`), then
+    x_buf[j] = x[x_rows[x_start + j]] and g_buf[j] = g[g_rows[g_start + j]] (gathers; empty ranges skip).
+
+    Task t of `num_parts` adds into the t-th range of out rows, in pair order, and copies the t-th slice of
+    each gather: the same result for any `num_parts` and thread count.
+    """
+    num_out = out.shape[0]
+    num_x, num_g = x_end - x_start, g_end - g_start
+    for t in prange(num_parts):
+        lo, hi = t * num_out // num_parts, (t + 1) * num_out // num_parts
+        for p in range(y_start, y_end):
+            r = y_rows[p]
+            if r >= lo and r < hi:
+                out_row = out[r]
+                y_row = y[p - y_start]
+                for c in range(out_row.shape[0]):
+                    out_row[c] += y_row[c]
+        for j in range(t * num_x // num_parts, (t + 1) * num_x // num_parts):
+            x_row = x[x_rows[x_start + j]]
+            buf_row = x_buf[j]
+            for c in range(x_row.shape[0]):
+                buf_row[c] = x_row[c]
+        for j in range(t * num_g // num_parts, (t + 1) * num_g // num_parts):
+            g_row = g[g_rows[g_start + j]]
+            buf_row = g_buf[j]
+            for c in range(g_row.shape[0]):
+                buf_row[c] = g_row[c]

@@ -3,8 +3,14 @@
 Two paths with the same maths:
 * CPU (float32/float64), behind an autograd.Function: for small channel counts a fused numba
   gather-GEMM-scatter micro-kernel (serial: no OpenMP region to stall on a busy core); for large ones
-  numba gathers rows per offset, torch.mm multiplies them and numba scatter-adds them in pair order.
-  Either way the summation order is fixed, so results are bit-identical from run to run.
+  numba gathers the rows of each offset, torch.mm multiplies them and numba scatter-adds them in pair order
+  (at more than one torch thread the scatter-add and the next offset's gathers run as one numba parallel
+  region, split by output row / by pair, see `_RowMover`).
+  Either way the summation order is fixed, so results are bit-identical from run to run and at any
+  thread count.
+  The backward walks the forward's rule book the other way (dst -> src) with the forward's kernel-major
+  weight: per offset, the gradient rows g[dst] are gathered once and give both grad_x (g_k @ W_k^T,
+  scattered to src) and grad_w[k] (x[src]^T g_k); narrow layers do both in one numba walk over the pairs.
 * any other device (and `backend="torch"`, or a CPU without numba, see `ops._numba`): plain torch ops,
   autograd for free; on CUDA `index_add_` uses float atomics, so results match to rounding but their
   summation order is not fixed.
@@ -13,7 +19,7 @@ in the features' float32; the output stays float32.
 """
 from __future__ import annotations
 
-from typing import Optional
+from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -61,81 +67,166 @@ def _mm(a: torch.Tensor, b: torch.Tensor, low: Optional[torch.dtype]) -> torch.T
     return torch.mm(a.to(low), b.to(low)) if low is not None else torch.mm(a, b)
 
 
+def _mm_into(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor, low: Optional[torch.dtype]) -> None:
+    """out = a @ b (out: a contiguous buffer of a's dtype), the GEMM in `low` when given."""
+    if low is None:
+        torch.mm(a, b, out=out)
+    else:
+        out.copy_(_mm(a, b, low))
+
+
+Gather = Tuple[torch.Tensor, np.ndarray, int, int, torch.Tensor]  # buf[:b - a] = x[rows[a:b]]: (x, rows, a, b, buf)
+
+
+class _RowMover:
+    """The row moves between the GEMMs of the wide layers: scatter-add one offset's products, gather the
+    next offset's rows.
+
+    At one torch thread: serial numba loops (no parallel region). At more: one numba parallel region per move,
+    each thread adding into its own range of output rows in pair order and copying a slice of each gather;
+    so the result is the serial loops', bit for bit, at any thread count. One region per move (not one per
+    gather / scatter) keeps the count of thread wake-ups per offset at GEMMs + 1."""
+
+    def __init__(self, dtype: torch.dtype) -> None:
+        self.threads = min(torch.get_num_threads(), _numba.numba.config.NUMBA_NUM_THREADS)
+        if self.threads > 1:
+            _numba.numba.set_num_threads(self.threads)
+        self._none = np.empty((0, 0), dtype=np.float32 if dtype == torch.float32 else np.float64)  # no rows
+        self._no_rows = np.empty(0, dtype=np.int64)
+
+    def move(self, scatter: Optional[Tuple[torch.Tensor, np.ndarray, int, int, torch.Tensor]] = None,
+             gathers: Sequence[Gather] = ()) -> None:
+        """scatter = (y, rows, a, b, out): out[rows[a:b]] += y[:b - a]; then every gather (at most two)."""
+        from . import _cpu_kernels as kernels
+        if self.threads == 1:
+            if scatter is not None:
+                y, rows, a, b, out = scatter
+                kernels.scatter_add_rows(y.numpy(), rows, a, b, out.numpy())
+            for x, rows, a, b, buf in gathers:
+                kernels.gather_rows(x.numpy(), rows, a, b, buf.numpy())
+            return
+        none, no_rows = self._none, self._no_rows
+        y_args = ((scatter[0].numpy(), scatter[1], scatter[2], scatter[3], scatter[4].numpy()) if scatter is not None
+                  else (none, no_rows, 0, 0, none))
+        g_args = [(x.numpy(), rows, a, b, buf.numpy()) for x, rows, a, b, buf in gathers]
+        g_args += [(none, no_rows, 0, 0, none)] * (2 - len(g_args))
+        kernels.move_rows_parallel(*y_args, *g_args[0], *g_args[1], self.threads)
+
+
 def _apply_pairs(x: torch.Tensor, w: torch.Tensor, src: np.ndarray, dst: np.ndarray, ptr: np.ndarray,
-                 centre: Optional[int], out: torch.Tensor, low: Optional[torch.dtype] = None) -> None:
-    """out[dst] += x[src] @ w[k] over every offset's pairs, plus out += x @ w[centre]; w (K, Ci, Co).
+                 centre: Optional[int], num_out: int, low: Optional[torch.dtype] = None) -> torch.Tensor:
+    """out (num_out, Co) = x @ w[centre] (SubM) + sum over offsets k of out[dst] += x[src] @ w[k]; x (N, Ci),
+    w (K, Ci, Co).
 
     `low` (bf16 under CPU autocast): the torch.mm GEMMs of wide layers run in bf16, the sums over offsets stay in
     `out`'s float32; the fused numba kernel of narrow layers always runs in float32."""
     from . import _cpu_kernels as kernels
     if w.shape[1] * w.shape[2] <= _FUSED_MAX_WEIGHTS:
+        out = _zeros((num_out, w.shape[2]), x.dtype)
         if centre is not None:
             rows, centre_ptr = _identity_pairs(x.shape[0], centre, w.shape[0])
             kernels.gather_gemm_scatter(x.numpy(), w.numpy(), rows, rows, centre_ptr, out.numpy())
         kernels.gather_gemm_scatter(x.numpy(), w.numpy(), src, dst, ptr, out.numpy())
-        return
-    w_low = w.to(low) if low is not None else None
-    if centre is not None:
-        if low is None:
-            out.addmm_(x, w[centre])
-        else:
-            out.add_(_mm(x, w_low[centre], low))
+        return out
+    w_low = w.to(low) if low is not None else w
+    if centre is not None:  # SubM: the identity term starts the sum (no zero fill)
+        out = _mm(x, w_low[centre], low).to(x.dtype)
+    else:
+        out = _zeros((num_out, w.shape[2]), x.dtype)
     counts = np.diff(ptr)
     if counts.max(initial=0) == 0:
-        return
+        return out
+    offsets = [int(k) for k in np.flatnonzero(counts)]
     x_buf = x.new_empty(int(counts.max()), w.shape[1])
     y_buf = x.new_empty(int(counts.max()), w.shape[2])
-    for k in np.flatnonzero(counts):
+    mover = _RowMover(x.dtype)
+    mover.move(gathers=[(x, src, int(ptr[offsets[0]]), int(ptr[offsets[0] + 1]), x_buf)])
+    for i, k in enumerate(offsets):
         a, b = int(ptr[k]), int(ptr[k + 1])
-        kernels.gather_rows(x.numpy(), src, a, b, x_buf.numpy())
-        if low is None:
-            torch.mm(x_buf[: b - a], w[k], out=y_buf[: b - a])
-        else:
-            y_buf[: b - a].copy_(_mm(x_buf[: b - a], w_low[k], low))
-        kernels.scatter_add_rows(y_buf.numpy(), dst, a, b, out.numpy())
+        _mm_into(x_buf[: b - a], w_low[k], y_buf[: b - a], low)
+        following = offsets[i + 1:i + 2]
+        mover.move((y_buf, dst, a, b, out), [(x, src, int(ptr[j]), int(ptr[j + 1]), x_buf) for j in following])
+    return out
 
 
-def _weight_grad(x: torch.Tensor, g: torch.Tensor, src: np.ndarray, dst: np.ndarray, ptr: np.ndarray,
-                 centre: Optional[int], gw: torch.Tensor, low: Optional[torch.dtype] = None) -> None:
-    """gw[k] += x[src]^T g[dst] over every offset's pairs, plus gw[centre] += x^T g; gw (K, Ci, Co)
-    (the GEMMs of wide layers in `low` when given, as in `_apply_pairs`)."""
+def _grads_fused(x: torch.Tensor, g: torch.Tensor, w: torch.Tensor, src: np.ndarray, dst: np.ndarray,
+                 ptr: np.ndarray, centre: Optional[int], want_x: bool,
+                 want_w: bool) -> Tuple[Optional[torch.Tensor], Optional[torch.Tensor]]:
+    """Narrow layers: (grad_x (N, Ci) or None, gw (K, Ci, Co) or None) in one numba walk over the pairs
+    (the SubM identity first, as in the forward); x (N, Ci), g (M, Co), w (K, Ci, Co)."""
     from . import _cpu_kernels as kernels
-    if gw.shape[1] * gw.shape[2] <= _FUSED_MAX_WEIGHTS:
-        if centre is not None:
-            rows, centre_ptr = _identity_pairs(x.shape[0], centre, gw.shape[0])
-            kernels.weight_grad(x.numpy(), g.numpy(), rows, rows, centre_ptr, gw.numpy())
-        kernels.weight_grad(x.numpy(), g.numpy(), src, dst, ptr, gw.numpy())
-        return
+    num_k, c_in, c_out = w.shape
+    w_t = w.transpose(1, 2).contiguous()  # (K, Co, Ci), a few KB
+    grad_x = _zeros((x.shape[0] if want_x else 0, c_in), x.dtype)
+    gw = _zeros((num_k, c_in, c_out) if want_w else (num_k, 0, 0), w.dtype)
+    arrays = (x.numpy(), g.numpy(), w_t.numpy())
     if centre is not None:
-        if low is None:
-            gw[centre].addmm_(x.t(), g)
-        else:
-            gw[centre].add_(_mm(x.t(), g, low))
+        rows, centre_ptr = _identity_pairs(x.shape[0], centre, num_k)
+        kernels.conv_grads(*arrays, rows, rows, centre_ptr, grad_x.numpy(), gw.numpy(), want_x, want_w)
+    kernels.conv_grads(*arrays, src, dst, ptr, grad_x.numpy(), gw.numpy(), want_x, want_w)
+    return (grad_x if want_x else None), (gw if want_w else None)
+
+
+def _grads_gemm(x: torch.Tensor, g: torch.Tensor, w: torch.Tensor, src: np.ndarray, dst: np.ndarray,
+                ptr: np.ndarray, centre: Optional[int], want_x: bool, want_w: bool,
+                low: Optional[torch.dtype]) -> Tuple[Optional[torch.Tensor], Optional[torch.Tensor]]:
+    """Wide layers: (grad_x (N, Ci) or None, gw (K, Ci, Co) or None); x (N, Ci), g (M, Co), w (K, Ci, Co).
+
+    One pass per kernel offset k: g_k = g[dst] is gathered once (and x_k = x[src] when gw is wanted), then
+    gw[k] = x_k^T g_k and grad_x[src] += g_k @ w[k]^T (scattered in pair order while the next offset's rows are
+    gathered). The SubM identity starts both sums (grad_x = g @ w[c]^T, gw[c] = x^T g): no zero fill of grad_x,
+    each gw[k] written once. GEMMs in `low` when given, as in `_apply_pairs`."""
+    num_k, c_in, c_out = w.shape
+    w_low = w.to(low) if low is not None else w
     counts = np.diff(ptr)
+    grad_x = gw = None
+    if want_x:
+        grad_x = (_mm(g, w_low[centre].t(), low).to(x.dtype) if centre is not None
+                  else _zeros(tuple(x.shape), x.dtype))
+    if want_w:
+        gw = x.new_empty((num_k, c_in, c_out))
+        for k in np.flatnonzero(counts == 0):
+            if k == centre:
+                _mm_into(x.t(), g, gw[k], low)
+            else:
+                gw[k].zero_()
     if counts.max(initial=0) == 0:
-        return
-    x_buf = x.new_empty(int(counts.max()), gw.shape[1])
-    g_buf = g.new_empty(int(counts.max()), gw.shape[2])
-    for k in np.flatnonzero(counts):
+        return grad_x, gw
+    offsets = [int(k) for k in np.flatnonzero(counts)]
+    rows = int(counts.max())
+    x_buf, g_buf, y_buf = x.new_empty(rows, c_in), g.new_empty(rows, c_out), x.new_empty(rows, c_in)
+
+    def gathers(k: int) -> List[Gather]:
         a, b = int(ptr[k]), int(ptr[k + 1])
-        kernels.gather_rows(x.numpy(), src, a, b, x_buf.numpy())
-        kernels.gather_rows(g.numpy(), dst, a, b, g_buf.numpy())
-        if low is None:
-            gw[k].addmm_(x_buf[: b - a].t(), g_buf[: b - a])
-        else:
-            gw[k].add_(_mm(x_buf[: b - a].t(), g_buf[: b - a], low))
+        return [(g, dst, a, b, g_buf)] + ([(x, src, a, b, x_buf)] if want_w else [])
+
+    mover = _RowMover(x.dtype)
+    mover.move(gathers=gathers(offsets[0]))
+    for i, k in enumerate(offsets):
+        a, b = int(ptr[k]), int(ptr[k + 1])
+        g_k = g_buf[: b - a]
+        if want_w:
+            _mm_into(x_buf[: b - a].t(), g_k, gw[k], low)
+        if want_x:
+            _mm_into(g_k, w_low[k].t(), y_buf[: b - a], low)
+        following = [row for j in offsets[i + 1:i + 2] for row in gathers(j)]
+        mover.move((y_buf, src, a, b, grad_x) if want_x else None, following)
+    return grad_x, gw
 
 
 class _SparseConvCPU(torch.autograd.Function):
-    """out[dst] += features[src] @ W_k over the pairs of each offset k (+ identity at `centre`)."""
+    """out[dst] += features[src] @ W_k over the pairs of each offset k (+ identity at `centre`).
+
+    The backward reuses the forward's pair lists (walked dst -> src) and kernel-major weight."""
 
     @staticmethod
     def forward(ctx, features, weight, src, dst, ptr, centre, num_out):
         x = features.detach().contiguous()
-        out = _zeros((num_out, weight.shape[0]), features.dtype)
         low = _cpu_autocast_dtype() if features.dtype == torch.float32 else None
-        _apply_pairs(x, _kernel_major(weight), src, dst, ptr, centre, out, low)
-        ctx.save_for_backward(x, weight)
+        w = _kernel_major(weight)  # (K, C_in, C_out)
+        out = _apply_pairs(x, w, src, dst, ptr, centre, num_out, low)
+        ctx.save_for_backward(x, weight)  # autograd's in-place check on `weight` also covers its copy `w`
+        ctx.w = w
         ctx.pairs = (src, dst, ptr, centre)
         ctx.low = low  # the backward GEMMs in the forward's precision
         return out
@@ -144,17 +235,17 @@ class _SparseConvCPU(torch.autograd.Function):
     def backward(ctx, grad_out):
         x, weight = ctx.saved_tensors
         src, dst, ptr, centre = ctx.pairs
-        g = grad_out.detach().contiguous()
+        want_x, want_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         grad_x = grad_w = None
-        if ctx.needs_input_grad[0]:
-            w_t = _kernel_major(weight).transpose(1, 2).contiguous()  # (K, C_out, C_in)
-            grad_x = _zeros(tuple(x.shape), x.dtype)
-            _apply_pairs(g, w_t, dst, src, ptr, centre, grad_x, ctx.low)
-        if ctx.needs_input_grad[1]:
-            c_out, c_in = weight.shape[0], weight.shape[-1]
-            gw = _zeros((len(ptr) - 1, c_in, c_out), weight.dtype)  # (K, C_in, C_out)
-            _weight_grad(x, g, src, dst, ptr, centre, gw, ctx.low)
-            grad_w = gw.permute(2, 0, 1).reshape(weight.shape)
+        if want_x or want_w:
+            g = grad_out.detach().contiguous()
+            w = ctx.w
+            if w.shape[1] * w.shape[2] <= _FUSED_MAX_WEIGHTS:
+                grad_x, gw = _grads_fused(x, g, w, src, dst, ptr, centre, want_x, want_w)
+            else:
+                grad_x, gw = _grads_gemm(x, g, w, src, dst, ptr, centre, want_x, want_w, ctx.low)
+            if gw is not None:
+                grad_w = gw.permute(2, 0, 1).reshape(weight.shape)
         return grad_x, grad_w, None, None, None, None, None
 
 

@@ -1,0 +1,171 @@
+"""The label-efficiency benchmark driver (benchmarks/label_efficiency.py): schedule, run order, resumption,
+parallel jobs and the report, with the training runs replaced by stubs that write result files (the real runs
+take hours; the pipeline itself is what scripts/quickstart.sh's CI test runs end to end)."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("label_efficiency", REPO / "benchmarks" / "label_efficiency.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+le = _load()
+
+
+def test_equal_steps_schedule_gives_small_ratios_more_epochs():
+    sizes = le.Sizes(waymo_frames=10, frames_per_sequence=5, kitti_frames=80, pretrain_epochs=1, finetune_epochs=30,
+                     batch=2, finetune_iters=100)
+    # 40 training frames: 20 % = 8 frames = 4 steps per epoch -> 25 epochs; 100 % = 20 steps -> 5 epochs
+    assert sizes.finetune_epochs_for(0.2) == 25
+    assert sizes.finetune_epochs_for(1.0) == 5
+    assert sizes.finetune_epochs_for(0.5) == 10  # 20 frames = 10 steps per epoch
+    sizes.finetune_iters = None
+    assert sizes.finetune_epochs_for(0.2) == 30 and sizes.finetune_epochs_for(1.0) == 30
+
+
+def test_run_order_is_seed_major_with_ablations_at_20_percent():
+    args = le.parse_args(["--seeds", "0", "1", "--ratios", "0.2", "1.0", "--ablations", "trail_k5", "trail",
+                          "--dry_run"])
+    runs = le.Benchmark(args).finetune_runs("second")
+    assert runs[:4] == [("scratch", 0.2, 0), ("proposalcontrast", 0.2, 0), ("trail", 0.2, 0), ("trail_k5", 0.2, 0)]
+    assert [s for _, _, s in runs] == [0] * 7 + [1] * 7  # a killed run has finished whole seeds first
+    assert ("trail_k5", 1.0, 0) not in runs and runs.count(("trail", 0.2, 1)) == 1
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--jobs", "0"], "--jobs"), (["--finetune_iters", "-3"], "--finetune_iters"), (["--ratios", "1.5"], "--ratios"),
+])
+def test_bad_arguments_fail_with_the_option_named(argv, message, capsys):
+    with pytest.raises(SystemExit):
+        le.parse_args(argv)
+    assert message in capsys.readouterr().err
+
+
+def _stub_runs(monkeypatch, bench, calls, delay=0.0):
+    """Pre-training / fine-tuning stubs: record the call and write the result file the real run would."""
+    active = {"now": 0, "max": 0}
+    lock = threading.Lock()
+
+    def track(fn):
+        def wrapped(*a):
+            with lock:
+                active["now"] += 1
+                active["max"] = max(active["max"], active["now"])
+            try:
+                time.sleep(delay)
+                return fn(*a)
+            finally:
+                with lock:
+                    active["now"] -= 1
+        return wrapped
+
+    def pretrain(detector, variant):
+        calls.append(("pretrain", variant))
+        return bench.out / f"{variant}.pth"
+
+    def finetune(detector, variant, ratio, seed):
+        if le.VARIANTS[variant] is not None:
+            assert ("pretrain", variant) in calls, "a fine-tune started before its pre-training"
+        calls.append(("finetune", variant, ratio, seed))
+        path = bench.out / f"{variant}_{ratio}_{seed}.txt"
+        path.write_text(str(10 * ratio + seed + (5 if variant == "trail" else 0)))
+        return path
+
+    monkeypatch.setattr(bench, "pretrain", track(pretrain))
+    monkeypatch.setattr(bench, "finetune", track(finetune))
+    monkeypatch.setattr(bench, "simulate", lambda: None)
+    monkeypatch.setattr(le, "_moderate_map", lambda path: float(Path(path).read_text()))
+    return active
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_run_reports_mean_and_std_over_seeds(tmp_path, monkeypatch, jobs):
+    md = tmp_path / "BENCHMARKS.md"
+    args = le.parse_args(["--out", str(tmp_path / "le"), "--seeds", "0", "2", "--ratios", "0.2", "1.0",
+                          "--ablations", "trail_k5", "--jobs", str(jobs), "--benchmarks_md", str(md),
+                          "--finetune_iters", "100"])
+    bench = le.Benchmark(args)
+    bench.out.mkdir(parents=True)
+    calls = []
+    active = _stub_runs(monkeypatch, bench, calls, delay=0.05 if jobs > 1 else 0.0)
+    results = bench.run()
+    assert sorted(c[1] for c in calls if c[0] == "pretrain") == ["proposalcontrast", "trail", "trail_k5"]
+    assert len([c for c in calls if c[0] == "finetune"]) == 2 * (2 * 3 + 1)
+    assert active["max"] == jobs
+    # seeds 0 and 2: scratch at 20 % -> 2.0 and 4.0, mean 3.00, sample std 1.41; TraIL-Det at 100 % -> 16, 17
+    assert results["second"]["scratch"][0.2] == {0: 2.0, 2: 4.0}
+    text = (bench.out / "results.md").read_text()
+    assert "| Scratch | 3.00 ± 1.41 (n=2) | 11.00 ± 1.41 (n=2) |" in text
+    assert "| TraIL-Det (k=7) | 8.00 ± 1.41 (n=2) | 16.00 ± 1.41 (n=2) |" in text
+    assert "| TraIL-Det k=5 | 3.00 ± 1.41 (n=2) | +0.00 |" in text
+    assert "100 optimiser steps at every label ratio, i.e. epochs 20%: 25, 100%: 5" in text
+    assert (bench.out / "label_efficiency_second.png").stat().st_size > 1000
+    assert json.loads((bench.out / "results.json").read_text())["second"]["trail"]["1"] == {"0": 15.0, "2": 17.0}
+    assert text in md.read_text() and md.read_text().startswith("# Benchmarks")
+
+
+def test_a_failed_run_stops_the_benchmark_with_its_log_tail(tmp_path):
+    log = tmp_path / "run.log"
+    with pytest.raises(SystemExit, match="command failed"):
+        le._run(["python3", "-c", "import sys; print('boom-line'); sys.exit(3)"], log, threads=1)
+    assert "boom-line" in log.read_text()
+
+
+def test_child_threads_follow_the_jobs(tmp_path, monkeypatch):
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    log = tmp_path / "run.log"
+    le._run(["python3", "-c", "import os; print('threads=' + os.environ['OMP_NUM_THREADS'])"], log, threads=1)
+    assert "threads=1" in log.read_text()
+    bench = le.Benchmark(le.parse_args(["--jobs", "2", "--dry_run"]))
+    assert bench.threads == max(1, le.CORES // 2)
+    assert le.Benchmark(le.parse_args(["--jobs", "1", "--dry_run"])).threads is None  # one job: train.py's own default
+
+
+def test_default_sizes_and_jobs_fit_a_night_on_two_cores():
+    args = le.parse_args([])
+    assert args.jobs == min(2, le.CORES) and args.seeds == [0, 1, 2] and args.ratios == [0.2, 0.5, 1.0]
+    bench = le.Benchmark(args)
+    assert bench.sizes.finetune_iters == 800 and len(bench.finetune_runs("second")) == 27 + 12
+    if le.CORES >= 2:
+        assert bench.estimate_hours("second") <= 10.0
+
+
+def test_pretraining_takes_the_fine_tuning_voxels_by_default(tmp_path):
+    bench = le.Benchmark(le.parse_args(["--out", str(tmp_path), "--dry_run"]))
+    voxels = {p["NAME"]: p for p in bench.waymo_pretrain_data_cfg("second")["DATA_PROCESSOR"]}
+    assert voxels["transform_points_to_voxels"]["VOXEL_SIZE"] == [0.1, 0.1, 0.1]  # second_tiny.yaml's
+    assert voxels["transform_points_to_voxels"]["MAX_NUMBER_OF_VOXELS"] == {"train": 16000, "test": 40000}
+    own = le.Benchmark(le.parse_args(["--out", str(tmp_path), "--pretrain_voxels", "cfg", "--dry_run"]))
+    own_voxels = {p["NAME"]: p for p in own.waymo_pretrain_data_cfg("second")["DATA_PROCESSOR"]}
+    assert own_voxels["transform_points_to_voxels"]["VOXEL_SIZE"] == [0.2, 0.2, 0.1]  # second_tiny_kitti.yaml's
+    points = {p["NAME"]: p for p in bench.waymo_pretrain_data_cfg("pointrcnn")["DATA_PROCESSOR"]}
+    assert points["sample_points"]["NUM_POINTS"] == {"train": 4096, "test": 4096}
+
+
+def test_a_pretraining_made_with_other_voxels_is_not_reused(tmp_path):
+    import yaml
+
+    own = le.Benchmark(le.parse_args(["--out", str(tmp_path), "--pretrain_voxels", "cfg", "--dry_run"]))
+    run_dir = tmp_path / "runs" / "second" / "pretrain_trail"
+    (run_dir / "ckpt").mkdir(parents=True)
+    (run_dir / "ckpt" / f"checkpoint_epoch_{own.sizes.pretrain_epochs}.pth").write_bytes(b"x")
+    cfg = yaml.safe_load(own.waymo_pretrain_cfg("second").read_text())
+    (run_dir / "second_trail_waymo.yaml").write_text(yaml.safe_dump(cfg))  # what train.py keeps of its cfg
+    assert own.pretrain("second", "trail").name == f"checkpoint_epoch_{own.sizes.pretrain_epochs}.pth"
+    default = le.Benchmark(le.parse_args(["--out", str(tmp_path), "--dry_run"]))
+    with pytest.raises(SystemExit, match="pre-trained with another DATA_CONFIG"):
+        default.pretrain("second", "trail")
