@@ -41,6 +41,7 @@ import platform
 import shlex
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -76,6 +77,9 @@ VARIANTS: Dict[str, Optional[List[str]]] = {
 # SECOND-tiny ~1 s (0.7 steps/s per job with --jobs 2); PointRCNN-tiny ~2 s (1.4 s for a batch of 1 at 1 thread
 # on a loaded machine in the smoke run, 2026-12-18).
 SEC_PER_ITER = {"second": 1.0, "pointrcnn": 2.0}
+# pre-training steps (2 scenes = 4 views) at the fine-tuning voxels: SECOND-tiny 3.65 s at 1 thread with --jobs 2
+# (2026-12-18; 0.2 m voxels took 1.8-2.9 s), i.e. ~2.4 s of 2 idle cores; PointRCNN-tiny ~2.8 s at smoke size
+PRETRAIN_SEC_PER_ITER = {"second": 2.4, "pointrcnn": 2.8}
 CORES = os.cpu_count() or 1
 # throughput of 2 single-threaded jobs over one 2-thread job (the numba sparse kernels are serial)
 PARALLEL_SPEEDUP = 1.5
@@ -108,7 +112,8 @@ class Sizes:
 # A night on 2 idle cores for SECOND (`--jobs 2`, ~0.7 steps/s each): 800 fine-tuning steps at every label ratio
 # (a probe, 2026-12-18: scratch at 100 % of the 40 training frames reached 55.5 moderate mAP after 800 steps; the
 # previous 30 epochs = 120 steps at 20 % reached 0), x 39 runs (27 main + 12 Table-3 runs at 20 %) ~ 6.2 h, + 6
-# pre-trainings of 10 epochs on the Waymo-format training sequences, + evaluation: ~7.5 h.
+# pre-trainings of 10 epochs (700 steps) on the Waymo-format training sequences (~2 h, two at a time), + evaluation:
+# ~8.5 h.
 FULL = Sizes(waymo_frames=200, frames_per_sequence=20, kitti_frames=80, pretrain_epochs=10, finetune_epochs=30,
              batch=2, finetune_iters=800)
 SMOKE = Sizes(waymo_frames=4, frames_per_sequence=2, kitti_frames=8, pretrain_epochs=1, finetune_epochs=1, batch=2)
@@ -169,6 +174,7 @@ class Benchmark:
         self.py = sys.executable
         # parallel jobs split the cores between them (each child's OMP_NUM_THREADS); one job: train.py's default
         self.threads = max(1, CORES // args.jobs) if args.jobs > 1 else None
+        self._cfg_lock = threading.Lock()
 
     # -- what runs
     def detectors(self) -> List[str]:
@@ -197,10 +203,11 @@ class Benchmark:
         per_epoch = lambda frames: max(1, -(-frames // s.batch))  # noqa: E731  (ceil)
         iters = sum(per_epoch(min(n_train, max(1, round(r * n_train)))) * s.finetune_epochs_for(r)
                     for _, r, _ in self.finetune_runs(detector))
-        iters += len(self.pretrain_variants(detector)) * per_epoch(s.waymo_frames) * s.pretrain_epochs
+        pre_iters = len(self.pretrain_variants(detector)) * per_epoch(s.waymo_frames) * s.pretrain_epochs
         parallel = min(self.args.jobs, CORES) if self.args.jobs > 1 else 1
         speedup = 1.0 if parallel == 1 else PARALLEL_SPEEDUP * parallel / 2
-        return iters * SEC_PER_ITER[detector] / speedup / 3600
+        seconds = iters * SEC_PER_ITER[detector] + pre_iters * PRETRAIN_SEC_PER_ITER[detector]
+        return seconds / speedup / 3600
 
     # -- data
     def simulate(self) -> None:
@@ -250,9 +257,11 @@ class Benchmark:
 
         path = self.out / "cfgs" / f"{detector}_trail_waymo.yaml"
         path.parent.mkdir(parents=True, exist_ok=True)
-        _atomic_write(path, yaml.safe_dump({"_BASE_CONFIG_": str(REPO / DETECTORS[detector][1]),
-                                            "CLASS_NAMES": ["Vehicle", "Pedestrian", "Cyclist"],
-                                            "DATA_CONFIG": self.waymo_pretrain_data_cfg(detector)}, sort_keys=False))
+        with self._cfg_lock:  # parallel pre-trainings of one detector share the file
+            _atomic_write(path, yaml.safe_dump({"_BASE_CONFIG_": str(REPO / DETECTORS[detector][1]),
+                                                "CLASS_NAMES": ["Vehicle", "Pedestrian", "Cyclist"],
+                                                "DATA_CONFIG": self.waymo_pretrain_data_cfg(detector)},
+                                               sort_keys=False))
         return path
 
     def _check_pretrain_cfg(self, detector: str, out_dir: Path) -> None:
@@ -456,9 +465,16 @@ def _processors_like(processors: List[Dict], reference: List[Dict]) -> List[Dict
 
 
 def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    """Write `text` to a unique temporary file next to `path`, then rename it over `path`."""
+    fd, tmp = tempfile.mkstemp(dir=str(path.parent), prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
 
 
 def _plain(value):

@@ -12,7 +12,7 @@
 # Resumable: run the same command again after a kill; finished runs (their result files) are skipped and a
 # run killed half-way resumes from its newest checkpoint.
 #
-#   bash scripts/benchmark_label_efficiency.sh                       # the full run -> output/label_efficiency (~7.5 h)
+#   bash scripts/benchmark_label_efficiency.sh                       # the full run -> output/label_efficiency (~8.5 h)
 #   bash scripts/benchmark_label_efficiency.sh --smoke --out /tmp/le # tiny sizes: checks the pipeline in minutes
 #   bash scripts/benchmark_label_efficiency.sh --dry_run             # list the runs
 # Other options: --seeds 0 1 2, --ratios 0.2 0.5 1.0, --detectors second pointrcnn, --ablations [NAME ...]

@@ -169,3 +169,17 @@ def test_a_pretraining_made_with_other_voxels_is_not_reused(tmp_path):
     default = le.Benchmark(le.parse_args(["--out", str(tmp_path), "--dry_run"]))
     with pytest.raises(SystemExit, match="pre-trained with another DATA_CONFIG"):
         default.pretrain("second", "trail")
+
+
+def test_parallel_pretrainings_write_their_shared_cfg_safely(tmp_path):
+    """Two pre-training variants of a detector start together (--jobs 2) and both write its cfg file."""
+    import yaml
+    from concurrent.futures import ThreadPoolExecutor
+
+    bench = le.Benchmark(le.parse_args(["--out", str(tmp_path), "--jobs", "2", "--dry_run"]))
+    with ThreadPoolExecutor(max_workers=8) as pool:
+        paths = list(pool.map(lambda _: bench.waymo_pretrain_cfg("second"), range(16)))
+    assert len(set(paths)) == 1
+    cfg = yaml.safe_load(paths[0].read_text())
+    assert cfg["DATA_CONFIG"] == bench.waymo_pretrain_data_cfg("second")
+    assert sorted(p.name for p in paths[0].parent.iterdir()) == ["second_trail_waymo.yaml"]  # no temp files left
