@@ -174,7 +174,6 @@ class Benchmark:
         self.py = sys.executable
         # parallel jobs split the cores between them (each child's OMP_NUM_THREADS); one job: train.py's default
         self.threads = max(1, CORES // args.jobs) if args.jobs > 1 else None
-        self._cfg_lock = threading.Lock()
 
     # -- what runs
     def detectors(self) -> List[str]:
@@ -257,11 +256,10 @@ class Benchmark:
 
         path = self.out / "cfgs" / f"{detector}_trail_waymo.yaml"
         path.parent.mkdir(parents=True, exist_ok=True)
-        with self._cfg_lock:  # parallel pre-trainings of one detector share the file
-            _atomic_write(path, yaml.safe_dump({"_BASE_CONFIG_": str(REPO / DETECTORS[detector][1]),
-                                                "CLASS_NAMES": ["Vehicle", "Pedestrian", "Cyclist"],
-                                                "DATA_CONFIG": self.waymo_pretrain_data_cfg(detector)},
-                                               sort_keys=False))
+        # parallel pre-trainings of one detector write the same text: each rename is atomic, so no lock
+        _atomic_write(path, yaml.safe_dump({"_BASE_CONFIG_": str(REPO / DETECTORS[detector][1]),
+                                            "CLASS_NAMES": ["Vehicle", "Pedestrian", "Cyclist"],
+                                            "DATA_CONFIG": self.waymo_pretrain_data_cfg(detector)}, sort_keys=False))
         return path
 
     def _check_pretrain_cfg(self, detector: str, out_dir: Path) -> None:
@@ -465,7 +463,8 @@ def _processors_like(processors: List[Dict], reference: List[Dict]) -> List[Dict
 
 
 def _atomic_write(path: Path, text: str) -> None:
-    """Write `text` to a unique temporary file next to `path`, then rename it over `path`."""
+    """Write `text` to a unique temporary file next to `path`, then rename it over `path` (safe with concurrent
+    writers: each has its own temporary file)."""
     fd, tmp = tempfile.mkstemp(dir=str(path.parent), prefix=path.name + ".", suffix=".tmp")
     try:
         with os.fdopen(fd, "w") as f:
