@@ -23,16 +23,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shlex
-import subprocess
 import sys
-import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))  # label_efficiency's runner
 
 FINETUNE_CFG = "cfgs/kitti_models/second_tiny.yaml"
 CLASSES = ("Car", "Pedestrian", "Cyclist")
@@ -40,26 +38,12 @@ GOALS = {("fp32", "bf16"): 0.3, ("bf16", "bf16"): 1.0}  # |delta moderate mAP| a
 FORCE_ENV = "PCDET_TRAIL_FORCE_BF16"
 
 
-def _cmd_text(cmd: Sequence) -> str:
-    return " ".join(shlex.quote(str(c)) for c in cmd)
-
-
 def run_logged(cmd: Sequence, log_file: Path, env_extra: Optional[Dict[str, str]] = None,
                threads: Optional[int] = None) -> float:
-    """Run `cmd` in the repo root with its output in `log_file`; seconds taken; SystemExit with the log's tail."""
-    log_file.parent.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ, **(env_extra or {}))
-    if threads is not None and not os.environ.get("OMP_NUM_THREADS", "").strip():
-        env["OMP_NUM_THREADS"] = str(threads)
-    print(f"$ {' '.join(f'{k}={v}' for k, v in (env_extra or {}).items())} {_cmd_text(cmd)}   (log: {log_file})",
-          flush=True)
-    t0 = time.time()
-    with open(log_file, "w") as log:
-        proc = subprocess.run([str(c) for c in cmd], cwd=str(REPO), stdout=log, stderr=subprocess.STDOUT, env=env)
-    if proc.returncode != 0:
-        tail = "\n".join(log_file.read_text(errors="replace").splitlines()[-15:])
-        raise SystemExit(f"bf16_accuracy: error: command failed (exit {proc.returncode}): {_cmd_text(cmd)}\n{tail}")
-    return time.time() - t0
+    """label_efficiency's runner (output appended to `log_file`, seconds taken, the log's tail on failure)."""
+    from label_efficiency import _run
+
+    return _run(cmd, log_file, threads, env_extra, tool="bf16_accuracy")
 
 
 def find_result(folder: Path) -> Path:

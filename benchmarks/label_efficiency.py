@@ -123,22 +123,27 @@ def _cmd_text(cmd: Sequence) -> str:
     return " ".join(shlex.quote(str(c)) for c in cmd)
 
 
-def _run(cmd: Sequence, log_file: Path, threads: Optional[int] = None) -> None:
-    """Run `cmd` in the repo root, output appended to `log_file`; raise with its tail on failure.
-    `threads`: OMP_NUM_THREADS for the child (parallel jobs split the cores), unless the caller set it."""
+def _run(cmd: Sequence, log_file: Path, threads: Optional[int] = None, env_extra: Optional[Dict[str, str]] = None,
+         tool: str = "label_efficiency") -> float:
+    """Run `cmd` in the repo root, output appended to `log_file`; seconds taken; raise with its tail on failure.
+    `threads`: OMP_NUM_THREADS for the child (parallel jobs split the cores), unless the caller set it;
+    `env_extra`: more environment variables (shown before the command); `tool`: the error message's prefix."""
     log_file.parent.mkdir(parents=True, exist_ok=True)
-    print(f"$ {_cmd_text(cmd)}   (log: {log_file})", flush=True)
-    env = dict(os.environ)
+    shown = "".join(f"{k}={v} " for k, v in (env_extra or {}).items()) + _cmd_text(cmd)
+    print(f"$ {shown}   (log: {log_file})", flush=True)
+    env = dict(os.environ, **(env_extra or {}))
     if threads is not None and not env.get("OMP_NUM_THREADS", "").strip():
         env["OMP_NUM_THREADS"] = str(threads)
+    t0 = time.time()
     with open(log_file, "a") as log:
-        log.write(f"\n$ {_cmd_text(cmd)}\n")
+        log.write(f"\n$ {shown}\n")
         log.flush()
         proc = subprocess.run([str(c) for c in cmd], cwd=str(REPO), stdout=log, stderr=subprocess.STDOUT, env=env)
     if proc.returncode != 0:
         tail = log_file.read_text(errors="replace").splitlines()[-15:]
-        raise SystemExit(f"label_efficiency: error: command failed (exit {proc.returncode}): {_cmd_text(cmd)}\n"
+        raise SystemExit(f"{tool}: error: command failed (exit {proc.returncode}): {_cmd_text(cmd)}\n"
                          + "\n".join(tail))
+    return time.time() - t0
 
 
 def seeded_train(seed: int, train_args: List[str]) -> int:

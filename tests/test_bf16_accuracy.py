@@ -130,3 +130,12 @@ def test_four_cells_goals_and_report(tmp_path, capsys):
     assert (tmp_path / "results.md").read_text().count("\n| ") >= 6
     pytest.importorskip("matplotlib")
     assert (tmp_path / "bf16_accuracy.png").stat().st_size > 1000
+
+
+def test_run_logged_passes_the_env_and_names_itself_on_failure(tmp_path):
+    log = tmp_path / "run.log"
+    seconds = bf.run_logged(["python3", "-c", "import os; print('force=' + os.environ[%r])" % bf.FORCE_ENV], log,
+                            {bf.FORCE_ENV: "1"}, threads=1)
+    assert seconds >= 0 and "force=1" in log.read_text() and f"{bf.FORCE_ENV}=1 python3" in log.read_text()
+    with pytest.raises(SystemExit, match=r"bf16_accuracy: error: command failed \(exit 3\)[\s\S]*boom"):
+        bf.run_logged(["python3", "-c", "import sys; print('boom'); sys.exit(3)"], log)
