@@ -30,6 +30,7 @@ killed half-way resumes from its newest checkpoint (scripts/train.py's auto-resu
     python benchmarks/label_efficiency.py --out output/label_efficiency            # the full run (a night)
     python benchmarks/label_efficiency.py --out /tmp/le --smoke                     # tiny sizes, minutes
     python benchmarks/label_efficiency.py --dry_run                                 # list the runs only
+    python benchmarks/label_efficiency.py --out output/label_efficiency --report_only  # the finished runs so far
 """
 from __future__ import annotations
 
@@ -297,10 +298,19 @@ class Benchmark:
         _run([self.py, __file__, "--seeded_train", "0", "--", *args], out_dir / "run.log", self.threads)
         return ckpt
 
-    def finetune(self, detector: str, variant: str, ratio: float, seed: int) -> Path:
-        out_dir = self.out / "runs" / detector / f"finetune_{variant}_r{int(round(ratio * 100))}_s{seed}"
+    def finetune_dir(self, detector: str, variant: str, ratio: float, seed: int) -> Path:
+        return self.out / "runs" / detector / f"finetune_{variant}_r{int(round(ratio * 100))}_s{seed}"
+
+    def finetune_result(self, detector: str, variant: str, ratio: float, seed: int) -> Path:
+        """The evaluation file a finished fine-tuning run leaves (its last epoch on the val half)."""
         epochs = self.sizes.finetune_epochs_for(ratio)
-        result = out_dir / "eval" / "eval_with_train" / f"epoch_{epochs}" / "val" / "result.txt"
+        return (self.finetune_dir(detector, variant, ratio, seed) / "eval" / "eval_with_train" / f"epoch_{epochs}"
+                / "val" / "result.txt")
+
+    def finetune(self, detector: str, variant: str, ratio: float, seed: int) -> Path:
+        out_dir = self.finetune_dir(detector, variant, ratio, seed)
+        epochs = self.sizes.finetune_epochs_for(ratio)
+        result = self.finetune_result(detector, variant, ratio, seed)
         if result.is_file():
             return result
         extra = [] if VARIANTS[variant] is None else ["--pretrained_model", self.pretrain(detector, variant)]
@@ -325,6 +335,8 @@ class Benchmark:
                 for v, r, s in runs:
                     print(f"  {d} {v} ratio={r} seed={s}")
             return {}
+        if self.args.report_only:
+            return self.report_finished(plan)
         self.simulate()
         self._save_wall(t0)
         results: Dict = {}
@@ -349,6 +361,28 @@ class Benchmark:
                        for v, by_r in by_v.items()} for d, by_v in results.items()}
         (self.out / "results.json").write_text(json.dumps(_jsonable(results), indent=2))
         self.report(results, self._save_wall(t0), time.time() - t0)
+        return results
+
+    def report_finished(self, plan: Dict[str, List[Tuple[str, float, int]]]) -> Dict:
+        """Tabulate the plan's finished runs (a cell without one reads n/a) and train nothing: a look at a long
+        run's results so far, or at runs made by several invocations into one results folder."""
+        results: Dict = {}
+        missing = []
+        for d, runs in plan.items():
+            for v, r, s in runs:
+                result = self.finetune_result(d, v, r, s)
+                if result.is_file():
+                    results.setdefault(d, {}).setdefault(v, {}).setdefault(r, {})[s] = _moderate_map(result)
+                else:
+                    missing.append(f"{d} {v} {r:.0%} seed {s}")
+        total = sum(len(runs) for runs in plan.values())
+        print(f"[label_efficiency] report only: {total - len(missing)} of {total} runs finished"
+              + (f"; not finished: {', '.join(missing)}" if missing else ""), flush=True)
+        results = {d: {v: {r: dict(sorted(by_s.items())) for r, by_s in sorted(by_r.items())}
+                       for v, by_r in by_v.items()} for d, by_v in results.items()}
+        state = self.out / "wall_time_s.json"
+        wall = float(json.loads(state.read_text())["done"]) if state.is_file() else 0.0
+        self.report(results, wall, 0.0, missing=len(missing), total=total)
         return results
 
     def _parallel(self, fn, items: Sequence) -> None:
@@ -377,7 +411,7 @@ class Benchmark:
         state.write_text(json.dumps({"done": total}))
         return total
 
-    def report(self, results: Dict, wall: float, this_wall: float) -> None:
+    def report(self, results: Dict, wall: float, this_wall: float, missing: int = 0, total: int = 0) -> None:
         md = [f"## Label efficiency on the simulator ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}"
               f"{', smoke sizes' if self.args.smoke else ''})", "",
               f"Command: `{_cmd_text(self.args.command)}`  ",
@@ -389,6 +423,9 @@ class Benchmark:
               f"half val) for fine-tuning ({self._schedule_text()}), batch {self.sizes.batch}; seeds "
               f"{list(self.args.seeds)}. Metric: moderate mAP, 3D AP R40 over {', '.join(CLASSES)} on the val half, "
               f"mean ± std over seeds.", ""]
+        if self.args.report_only:
+            md += [f"Report only (`--report_only`): {total - missing} of the {total} runs of this plan finished; "
+                       "a cell's n counts its finished seeds.", ""]
         for det, by_variant in results.items():
             md += [f"### {det}", "", "| pre-training | " + " | ".join(f"{r:.0%} labels" for r in self.args.ratios)
                    + " |", "|---|" + "---|" * len(self.args.ratios)]
@@ -567,6 +604,9 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     p.add_argument("--benchmarks_md", default=None,
                    help="markdown file appended to (default BENCHMARKS.md; --smoke: <out>/BENCHMARKS.md)")
     p.add_argument("--dry_run", action="store_true", help="list the runs and stop")
+    p.add_argument("--report_only", action="store_true",
+                   help="tabulate the finished runs of this plan (n/a where none) and append the report; trains "
+                        "nothing")
     args = p.parse_args(argv)
     args.command = ["python", "benchmarks/label_efficiency.py", *(argv if argv is not None else sys.argv[1:])]
     args.seeds = args.seeds if args.seeds is not None else ([0, 1] if args.smoke else [0, 1, 2])

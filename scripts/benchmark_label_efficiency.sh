@@ -15,6 +15,7 @@
 #   bash scripts/benchmark_label_efficiency.sh                       # the full run -> output/label_efficiency (~8.5 h)
 #   bash scripts/benchmark_label_efficiency.sh --smoke --out /tmp/le # tiny sizes: checks the pipeline in minutes
 #   bash scripts/benchmark_label_efficiency.sh --dry_run             # list the runs
+#   bash scripts/benchmark_label_efficiency.sh --report_only         # tabulate the runs finished so far, train nothing
 # Other options: --seeds 0 1 2, --ratios 0.2 0.5 1.0, --detectors second pointrcnn, --ablations [NAME ...]
 # (trail_k5 trail trail_k10 trail_single_head trail_r_trail; none with a bare --ablations), --pretrain_epochs N,
 # --finetune_iters N, --finetune_epochs N, --jobs N, --kitti_frames N, --waymo_frames N, --workers N, --benchmarks_md FILE (--smoke writes <out>/BENCHMARKS.md instead).

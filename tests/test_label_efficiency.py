@@ -118,6 +118,35 @@ def test_run_reports_mean_and_std_over_seeds(tmp_path, monkeypatch, jobs):
     assert text in md.read_text() and md.read_text().startswith("# Benchmarks")
 
 
+def test_report_only_tabulates_the_finished_runs_and_trains_nothing(tmp_path, monkeypatch, capsys):
+    md = tmp_path / "BENCHMARKS.md"
+    args = le.parse_args(["--out", str(tmp_path / "le"), "--seeds", "0", "1", "--ratios", "0.2", "1.0",
+                          "--ablations", "--benchmarks_md", str(md), "--finetune_iters", "100", "--report_only"])
+    bench = le.Benchmark(args)
+    finished = {("scratch", 0.2, 0): 2.0, ("scratch", 0.2, 1): 4.0, ("trail", 0.2, 0): 7.0, ("scratch", 1.0, 0): 9.0}
+    for (v, r, s), m_ap in finished.items():
+        result = bench.finetune_result("second", v, r, s)
+        result.parent.mkdir(parents=True)
+        result.write_text(str(m_ap))
+    (bench.out / "wall_time_s.json").write_text(json.dumps({"done": 600.0}))
+
+    def no_training(*a):
+        raise AssertionError("--report_only started a run")
+
+    for name in ("simulate", "pretrain", "finetune"):
+        monkeypatch.setattr(bench, name, no_training)
+    monkeypatch.setattr(le, "_moderate_map", lambda path: float(Path(path).read_text()))
+    results = bench.run()
+    assert results["second"]["scratch"] == {0.2: {0: 2.0, 1: 4.0}, 1.0: {0: 9.0}}
+    out = capsys.readouterr().out
+    assert "report only: 4 of 12 runs finished" in out and "proposalcontrast 20% seed 0" in out
+    text = (bench.out / "results.md").read_text()
+    assert "| Scratch | 3.00 ± 1.41 (n=2) | 9.00 (n=1) |" in text
+    assert "| ProposalContrast-style (TraIL off) | n/a | n/a |" in text
+    assert "4 of the 12 runs of this plan finished" in text and "Wall time: 10.0 min" in text
+    assert text in md.read_text()
+
+
 def test_a_failed_run_stops_the_benchmark_with_its_log_tail(tmp_path):
     log = tmp_path / "run.log"
     with pytest.raises(SystemExit, match="command failed"):
