@@ -357,8 +357,7 @@ class Benchmark:
 
         self._parallel(lambda p: self.pretrain(*p), pretrains)  # every fine-tune's checkpoint first
         self._parallel(finetune, jobs)
-        results = {d: {v: {r: dict(sorted(by_s.items())) for r, by_s in sorted(by_r.items())}
-                       for v, by_r in by_v.items()} for d, by_v in results.items()}
+        results = _sorted_results(results)
         (self.out / "results.json").write_text(json.dumps(_jsonable(results), indent=2))
         self.report(results, self._save_wall(t0), time.time() - t0)
         return results
@@ -378,8 +377,7 @@ class Benchmark:
         total = sum(len(runs) for runs in plan.values())
         print(f"[label_efficiency] report only: {total - len(missing)} of {total} runs finished"
               + (f"; not finished: {', '.join(missing)}" if missing else ""), flush=True)
-        results = {d: {v: {r: dict(sorted(by_s.items())) for r, by_s in sorted(by_r.items())}
-                       for v, by_r in by_v.items()} for d, by_v in results.items()}
+        results = _sorted_results(results)
         state = self.out / "wall_time_s.json"
         wall = float(json.loads(state.read_text())["done"]) if state.is_file() else 0.0
         self.report(results, wall, 0.0, missing=len(missing), total=total)
@@ -553,6 +551,12 @@ def _mean_std(by_seed: Optional[Dict]) -> str:
         return "n/a"
     n = len(_values(by_seed))
     return f"{m:.2f} (n=1)" if n == 1 else f"{m:.2f} ± {_std(by_seed):.2f} (n={n})"  # no spread from one seed
+
+
+def _sorted_results(results: Dict) -> Dict:
+    """{detector: {variant: {ratio: {seed: mAP}}}} with ratios and seeds in ascending order."""
+    return {d: {v: {r: dict(sorted(by_s.items())) for r, by_s in sorted(by_r.items())} for v, by_r in by_v.items()}
+            for d, by_v in results.items()}
 
 
 def _jsonable(results: Dict) -> Dict:
