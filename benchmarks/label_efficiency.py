@@ -86,6 +86,7 @@ CORES = os.cpu_count() or 1
 PARALLEL_SPEEDUP = 1.5
 MAIN_VARIANTS = ("scratch", "proposalcontrast", "trail")
 ABLATION_VARIANTS = ("trail_k5", "trail", "trail_k10", "trail_single_head", "trail_r_trail")
+PAIRS = (("trail", "scratch"), ("proposalcontrast", "scratch"), ("trail", "proposalcontrast"))  # paired differences
 LABELS = {"scratch": "Scratch", "proposalcontrast": "ProposalContrast-style (TraIL off)", "trail": "TraIL-Det (k=7)",
           "trail_k5": "TraIL-Det k=5", "trail_k10": "TraIL-Det k=10", "trail_single_head": "TraIL-Det, 1 head",
           "trail_r_trail": "TraIL-Det, R-TraIL"}
@@ -430,15 +431,21 @@ class Benchmark:
             for v in MAIN_VARIANTS:
                 md.append(f"| {LABELS[v]} | " + " | ".join(_mean_std(by_variant.get(v, {}).get(r)) for r in
                                                            self.args.ratios) + " |")
+            md += ["", "Differences paired by seed (one seed = one labelled subset and one initialisation for all "
+                   "variants): mean ± std of the per-seed differences, and in how many seeds the first is above.", "",
+                   "| difference | " + " | ".join(f"{r:.0%} labels" for r in self.args.ratios) + " |",
+                   "|---|" + "---|" * len(self.args.ratios)]
+            for a, b in PAIRS:
+                md.append(f"| {LABELS[a]} − {LABELS[b]} | " + " | ".join(
+                    _paired(by_variant.get(a, {}).get(r), by_variant.get(b, {}).get(r)) for r in self.args.ratios)
+                    + " |")
             ablations = [v for v in ("scratch",) + ABLATION_VARIANTS if by_variant.get(v, {}).get(0.2)]
             if [v for v in ablations if v not in ("scratch", "trail")]:
-                md += ["", f"Table-3 axes at 20 % labels ({det}):", "", "| variant | moderate mAP | Δ vs scratch |",
-                       "|---|---|---|"]
-                base = _mean(by_variant.get("scratch", {}).get(0.2))
+                md += ["", f"Table-3 axes at 20 % labels ({det}):", "",
+                       "| variant | moderate mAP | Δ vs scratch (paired by seed) |", "|---|---|---|"]
+                base = by_variant.get("scratch", {}).get(0.2)
                 for v in ablations:
-                    m = _mean(by_variant[v][0.2])
-                    delta = "n/a" if m is None or base is None else f"{m - base:+.2f}"
-                    md.append(f"| {LABELS[v]} | {_mean_std(by_variant[v][0.2])} | {delta} |")
+                    md.append(f"| {LABELS[v]} | {_mean_std(by_variant[v][0.2])} | {_paired(by_variant[v][0.2], base)} |")
             plot = self.plot(det, by_variant)
             md += ["", f"Plot: `{plot}`", ""]
         text = "\n".join(md) + "\n"
@@ -551,6 +558,17 @@ def _mean_std(by_seed: Optional[Dict]) -> str:
         return "n/a"
     n = len(_values(by_seed))
     return f"{m:.2f} (n=1)" if n == 1 else f"{m:.2f} ± {_std(by_seed):.2f} (n={n})"  # no spread from one seed
+
+
+def _paired(first: Optional[Dict], second: Optional[Dict]) -> str:
+    """first − second over the seeds both have: mean ± std (n, how many seeds first is above); n/a if none."""
+    seeds = [s for s in (first or {}) if first[s] is not None and (second or {}).get(s) is not None]
+    if not seeds:
+        return "n/a"
+    diffs = [first[s] - second[s] for s in seeds]
+    above = sum(d > 0 for d in diffs)
+    spread = f" ± {float(np.std(diffs, ddof=1)):.2f}" if len(diffs) > 1 else ""
+    return f"{float(np.mean(diffs)):+.2f}{spread} (n={len(diffs)}, above in {above}/{len(diffs)})"
 
 
 def _sorted_results(results: Dict) -> Dict:

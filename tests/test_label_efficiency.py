@@ -111,7 +111,9 @@ def test_run_reports_mean_and_std_over_seeds(tmp_path, monkeypatch, jobs):
     text = (bench.out / "results.md").read_text()
     assert "| Scratch | 3.00 ± 1.41 (n=2) | 11.00 ± 1.41 (n=2) |" in text
     assert "| TraIL-Det (k=7) | 8.00 ± 1.41 (n=2) | 16.00 ± 1.41 (n=2) |" in text
-    assert "| TraIL-Det k=5 | 3.00 ± 1.41 (n=2) | +0.00 |" in text
+    assert "| TraIL-Det k=5 | 3.00 ± 1.41 (n=2) | +0.00 ± 0.00 (n=2, above in 0/2) |" in text
+    # paired by seed: TraIL-Det is the scratch value + 5 in every seed, so the spread of the differences is 0
+    assert "| TraIL-Det (k=7) − Scratch | +5.00 ± 0.00 (n=2, above in 2/2) | +5.00 ± 0.00 (n=2, above in 2/2) |" in text
     assert "100 optimiser steps at every label ratio, i.e. epochs 20%: 25, 100%: 5" in text
     assert (bench.out / "label_efficiency_second.png").stat().st_size > 1000
     assert json.loads((bench.out / "results.json").read_text())["second"]["trail"]["1"] == {"0": 15.0, "2": 17.0}
@@ -144,6 +146,7 @@ def test_report_only_tabulates_the_finished_runs_and_trains_nothing(tmp_path, mo
     assert "| Scratch | 3.00 ± 1.41 (n=2) | 9.00 (n=1) |" in text
     assert "| ProposalContrast-style (TraIL off) | n/a | n/a |" in text
     assert "4 of the 12 runs of this plan finished" in text and "Wall time: 10.0 min" in text
+    assert "| TraIL-Det (k=7) − Scratch | +5.00 (n=1, above in 1/1) | n/a |" in text  # seed 0 only
     assert text in md.read_text()
 
 
