@@ -379,9 +379,7 @@ class Benchmark:
         print(f"[label_efficiency] report only: {total - len(missing)} of {total} runs finished"
               + (f"; not finished: {', '.join(missing)}" if missing else ""), flush=True)
         results = _sorted_results(results)
-        state = self.out / "wall_time_s.json"
-        wall = float(json.loads(state.read_text())["done"]) if state.is_file() else 0.0
-        self.report(results, wall, 0.0, missing=len(missing), total=total)
+        self.report(results, self._spent_wall(), 0.0, missing=len(missing), total=total)
         return results
 
     def _parallel(self, fn, items: Sequence) -> None:
@@ -402,13 +400,16 @@ class Benchmark:
 
     def _save_wall(self, t0: float) -> float:
         """Wall seconds over every invocation (a resumed run adds to the killed ones); returns the total."""
-        state = self.out / "wall_time_s.json"
-        spent = json.loads(state.read_text()) if state.is_file() else {"done": 0.0}
         if not hasattr(self, "_wall_base"):
-            self._wall_base = float(spent["done"])
+            self._wall_base = self._spent_wall()
         total = self._wall_base + (time.time() - t0)
-        state.write_text(json.dumps({"done": total}))
+        (self.out / "wall_time_s.json").write_text(json.dumps({"done": total}))
         return total
+
+    def _spent_wall(self) -> float:
+        """Wall seconds the earlier invocations into this results folder recorded (0 for a new folder)."""
+        state = self.out / "wall_time_s.json"
+        return float(json.loads(state.read_text())["done"]) if state.is_file() else 0.0
 
     def report(self, results: Dict, wall: float, this_wall: float, missing: int = 0, total: int = 0) -> None:
         md = [f"## Label efficiency on the simulator ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}"
