@@ -23,6 +23,11 @@ Seeds: fine-tuning seed s seeds python / numpy / torch before `scripts/train.py`
 augmentation) and picks the labelled subset (`LABEL_RATIO_SEED s`); each pre-training variant is run once
 (seed 0), so the spread covers fine-tuning only.
 
+Fine-tuning LR of a pre-trained backbone: `--backbone_lr_scale F` fine-tunes the pre-trained variants with
+`OPTIMIZATION.LR_SCALE` F on every module the pre-training checkpoint holds (SECOND: backbone_3d, backbone_2d), the
+head at the cfg's LR, into their own folders (`finetune_<variant>_lrs<F>_r<R>_s<S>`); scratch runs are shared
+with the unscaled plan (scratch has nothing pre-trained to protect).
+
 Resumable: every run writes into its own folder and a finished run is recognised by its result file
 (`ckpt/checkpoint_epoch_<E>.pth` for pre-training, `eval/.../result.txt` for fine-tuning) and skipped; a run
 killed half-way resumes from its newest checkpoint (scripts/train.py's auto-resume).
@@ -299,8 +304,13 @@ class Benchmark:
         _run([self.py, __file__, "--seeded_train", "0", "--", *args], out_dir / "run.log", self.threads)
         return ckpt
 
+    def lr_scaled(self, variant: str) -> bool:
+        """Whether this variant's fine-tunes run with --backbone_lr_scale (pre-trained variants only)."""
+        return self.args.backbone_lr_scale is not None and VARIANTS[variant] is not None
+
     def finetune_dir(self, detector: str, variant: str, ratio: float, seed: int) -> Path:
-        return self.out / "runs" / detector / f"finetune_{variant}_r{int(round(ratio * 100))}_s{seed}"
+        scaled = f"_lrs{self.args.backbone_lr_scale:g}" if self.lr_scaled(variant) else ""
+        return self.out / "runs" / detector / f"finetune_{variant}{scaled}_r{int(round(ratio * 100))}_s{seed}"
 
     def finetune_result(self, detector: str, variant: str, ratio: float, seed: int) -> Path:
         """The evaluation file a finished fine-tuning run leaves (its last epoch on the val half)."""
@@ -314,10 +324,15 @@ class Benchmark:
         result = self.finetune_result(detector, variant, ratio, seed)
         if result.is_file():
             return result
-        extra = [] if VARIANTS[variant] is None else ["--pretrained_model", self.pretrain(detector, variant)]
-        args = self._train_args(DETECTORS[detector][0], out_dir, epochs,
-                                ["DATA_CONFIG.DATA_PATH", self.kitti, "DATA_CONFIG.LABEL_RATIO", ratio,
-                                 "DATA_CONFIG.LABEL_RATIO_SEED", seed], extra)
+        sets = ["DATA_CONFIG.DATA_PATH", self.kitti, "DATA_CONFIG.LABEL_RATIO", ratio, "DATA_CONFIG.LABEL_RATIO_SEED", seed]
+        extra = []
+        if VARIANTS[variant] is not None:
+            ckpt = self.pretrain(detector, variant)
+            extra = ["--pretrained_model", ckpt]
+            if self.lr_scaled(variant):
+                sets += ["OPTIMIZATION.LR_SCALE", ",".join(f"{m}:{self.args.backbone_lr_scale:g}"
+                                                           for m in pretrained_modules(ckpt))]
+        args = self._train_args(DETECTORS[detector][0], out_dir, epochs, sets, extra)
         _run([self.py, __file__, "--seeded_train", seed, "--", *args], out_dir / "run.log", self.threads)
         return result
 
@@ -423,6 +438,9 @@ class Benchmark:
               f"half val) for fine-tuning ({self._schedule_text()}), batch {self.sizes.batch}; seeds "
               f"{list(self.args.seeds)}. Metric: moderate mAP, 3D AP R40 over {', '.join(CLASSES)} on the val half, "
               f"mean ± std over seeds.", ""]
+        if self.args.backbone_lr_scale is not None:
+            md += [f"Fine-tuning: the pre-trained variants' backbones at {self.args.backbone_lr_scale:g} x the LR "
+                   f"(`--backbone_lr_scale`, `OPTIMIZATION.LR_SCALE`), the head at the cfg's; scratch unscaled.", ""]
         if self.args.report_only:
             md += [f"Report only (`--report_only`): {total - missing} of the {total} runs of this plan finished; "
                        "a cell's n counts its finished seeds.", ""]
@@ -488,11 +506,21 @@ class Benchmark:
             ax.set_title(f"{det}: label efficiency on simulated KITTI")
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
-            path = self.out / f"label_efficiency_{det}.png"
+            scaled = "" if self.args.backbone_lr_scale is None else f"_lrs{self.args.backbone_lr_scale:g}"
+            path = self.out / f"label_efficiency_{det}{scaled}.png"
             fig.savefig(path, bbox_inches="tight")
         finally:
             plt.close(fig)
         return path
+
+
+def pretrained_modules(ckpt: Path) -> List[str]:
+    """Top-level modules whose weights a pre-training checkpoint holds (its TraIL-Det heads left out)."""
+    import torch
+
+    state = torch.load(str(ckpt), map_location="cpu", weights_only=True)["model_state"]
+    names = dict.fromkeys(key.split(".")[0] for key in state if "." in key)
+    return [n for n in names if not n.startswith("trail_")]
 
 
 def _processors_like(processors: List[Dict], reference: List[Dict]) -> List[Dict]:
@@ -623,6 +651,9 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     p.add_argument("--pretrain_voxels", choices=("finetune", "cfg"), default="finetune",
                    help="pre-training voxel size / voxel cap / sampled points: the fine-tuning cfg's (default) or the "
                         "pre-training cfg's own (second_tiny_kitti.yaml: 0.2 m x/y voxels)")
+    p.add_argument("--backbone_lr_scale", type=float, default=None,
+                   help="fine-tune the pre-trained variants with OPTIMIZATION.LR_SCALE F on the pre-trained modules "
+                        "(their own run folders; scratch unscaled)")
     p.add_argument("--workers", type=int, default=0)
     p.add_argument("--benchmarks_md", default=None,
                    help="markdown file appended to (default BENCHMARKS.md; --smoke: <out>/BENCHMARKS.md)")
@@ -640,6 +671,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     for r in args.ratios:
         if not 0.0 < r <= 1.0:
             p.error(f"--ratios: {r} is not in (0, 1]")
+    if args.backbone_lr_scale is not None and not args.backbone_lr_scale >= 0:
+        p.error(f"--backbone_lr_scale: expected a number >= 0, got {args.backbone_lr_scale}")
     for key in ("jobs", "finetune_iters", "finetune_epochs", "pretrain_epochs", "kitti_frames", "waymo_frames"):
         value = getattr(args, key)
         if value is not None and value < 1:

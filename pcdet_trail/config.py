@@ -30,6 +30,7 @@ OPTIONAL_KEYS = {
     "DATA_CONFIG.TRAIL_VIEWS.ENABLED": True,
     "OPTIMIZATION.SKIP_NONFINITE_LOSS": False,
     "OPTIMIZATION.FIND_UNUSED_PARAMETERS": False,
+    "OPTIMIZATION.LR_SCALE": {},  # --set OPTIMIZATION.LR_SCALE backbone_3d:0.1,backbone_2d:0.1
 }
 
 
@@ -147,6 +148,20 @@ def _set_dict_from_string(target: EasyDict, raw: str, key: str) -> None:
         target[sub_key] = _cast_like(sub_val, target[sub_key], f"{key}.{sub_key}")
 
 
+def _new_dict_from_string(raw: str, key: str) -> EasyDict:
+    """A dict for an optional key that the cfg lacks: a Python literal or `k1:v1,k2:v2` (any sub-keys)."""
+    literal = _literal_or_none(raw, dict)
+    if literal is not None:
+        return EasyDict(literal)
+    value = EasyDict()
+    for item in raw.split(","):
+        if ":" not in item:
+            raise ConfigError(f"--set {key}: expected 'subkey:value[,subkey:value]' for a dict, got {raw!r}")
+        sub_key, sub_val = item.split(":", 1)
+        value[sub_key] = _cast_like(sub_val, None, f"{key}.{sub_key}")
+    return value
+
+
 def _set_list_from_string(raw: str, template: list, key: str) -> list:
     """`a,b,c` for a list; elements cast to the type of the current first element."""
     value = _literal_or_none(raw, (list, tuple))
@@ -172,7 +187,8 @@ def cfg_from_list(cfg_list: Sequence[str], config: EasyDict) -> EasyDict:
             node = node[part]
         leaf = parts[-1]
         if isinstance(node, dict) and leaf not in node and key in OPTIONAL_KEYS:
-            node[leaf] = _cast_like(raw, OPTIONAL_KEYS[key], key)
+            default = OPTIONAL_KEYS[key]
+            node[leaf] = _new_dict_from_string(raw, key) if isinstance(default, dict) else _cast_like(raw, default, key)
             continue
         if not isinstance(node, dict) or leaf not in node:
             known = ", ".join(map(str, node)) if isinstance(node, dict) else "none"

@@ -18,7 +18,8 @@
 #   bash scripts/benchmark_label_efficiency.sh --report_only         # tabulate the runs finished so far, train nothing
 # Other options: --seeds 0 1 2, --ratios 0.2 0.5 1.0, --detectors second pointrcnn, --ablations [NAME ...]
 # (trail_k5 trail trail_k10 trail_single_head trail_r_trail; none with a bare --ablations), --pretrain_epochs N,
-# --finetune_iters N, --finetune_epochs N, --jobs N, --kitti_frames N, --waymo_frames N, --workers N, --benchmarks_md FILE (--smoke writes <out>/BENCHMARKS.md instead).
+# --finetune_iters N, --finetune_epochs N, --jobs N, --kitti_frames N, --waymo_frames N, --workers N, --benchmarks_md FILE (--smoke writes <out>/BENCHMARKS.md instead),
+# --backbone_lr_scale F (pre-trained backbones fine-tuned at F x the LR: OPTIMIZATION.LR_SCALE), --report_only, --dry_run.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 exec "${PYTHON:-python3}" benchmarks/label_efficiency.py "$@"

@@ -215,3 +215,34 @@ def test_parallel_pretrainings_write_their_shared_cfg_safely(tmp_path):
     cfg = yaml.safe_load(paths[0].read_text())
     assert cfg["DATA_CONFIG"] == bench.waymo_pretrain_data_cfg("second")
     assert sorted(p.name for p in paths[0].parent.iterdir()) == ["second_trail_waymo.yaml"]  # no temp files left
+
+
+def test_backbone_lr_scale_fine_tunes_the_pretrained_modules_slower_in_their_own_folders(tmp_path, monkeypatch):
+    import torch
+
+    ckpt = tmp_path / "pretrain.pth"
+    torch.save({"model_state": {"backbone_3d.conv.weight": torch.zeros(1), "backbone_2d.blocks.0.weight": torch.zeros(1),
+                                "trail_head.proj.weight": torch.zeros(1), "global_step": torch.zeros(1)}}, ckpt)
+    assert le.pretrained_modules(ckpt) == ["backbone_3d", "backbone_2d"]
+    bench = le.Benchmark(le.parse_args(["--out", str(tmp_path / "le"), "--backbone_lr_scale", "0.1", "--dry_run"]))
+    monkeypatch.setattr(bench, "pretrain", lambda detector, variant: ckpt)
+    commands = []
+
+    def fake_run(cmd, log_file, threads=None):
+        commands.append([str(c) for c in cmd])
+        result = Path(log_file).parent / "eval" / "eval_with_train" / f"epoch_{bench.sizes.finetune_epochs_for(0.2)}"
+        (result / "val").mkdir(parents=True)
+        (result / "val" / "result.txt").write_text("1.0")
+
+    monkeypatch.setattr(le, "_run", fake_run)
+    trail = bench.finetune("second", "trail", 0.2, 0)
+    scratch = bench.finetune("second", "scratch", 0.2, 0)
+    assert "finetune_trail_lrs0.1_r20_s0" in str(trail) and "finetune_scratch_r20_s0" in str(scratch)
+    trail_cmd, scratch_cmd = commands
+    at = trail_cmd.index("OPTIMIZATION.LR_SCALE")
+    assert trail_cmd[at + 1] == "backbone_3d:0.1,backbone_2d:0.1" and "--pretrained_model" in trail_cmd
+    assert "OPTIMIZATION.LR_SCALE" not in scratch_cmd  # nothing pre-trained to protect
+    unscaled = le.Benchmark(le.parse_args(["--out", str(tmp_path / "le"), "--dry_run"]))
+    assert unscaled.finetune_dir("second", "trail", 0.2, 0).name == "finetune_trail_r20_s0"
+    with pytest.raises(SystemExit):
+        le.parse_args(["--backbone_lr_scale", "-1"])

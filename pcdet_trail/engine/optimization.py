@@ -5,6 +5,10 @@
 * `adam` / `sgd`: one plain torch optimizer driven by `LambdaStepLR` (DECAY_STEP_LIST, LR_DECAY, LR_CLIP),
   optionally preceded by `CosineWarmupLR` for the first WARMUP_EPOCH epochs (LR_WARMUP).
 
+`OPTIMIZATION.LR_SCALE` (ours, not OpenPCDet's): `{module prefix: factor}` multiplies the LR of the parameters
+under that prefix of `model.named_parameters()` (the longest matching prefix wins; 0 freezes them), e.g. a lower
+LR for a pre-trained backbone than for the fresh head. Absent, the param groups are exactly OpenPCDet's.
+
 Every scheduler is stepped with the global iteration (`scheduler.step(accumulated_iter)`) and writes plain
 Python floats into the optimizer, so optimizer state dicts load with `torch.load(weights_only=True)`.
 """
@@ -76,6 +80,78 @@ def split_bn_param_groups(model: nn.Module) -> Tuple[List[nn.Parameter], List[nn
 
 
 # ----------------------------------------------------------------------------------------------------------
+# OPTIMIZATION.LR_SCALE: per-module LR factors
+# ----------------------------------------------------------------------------------------------------------
+def read_lr_scales(model: nn.Module, optim_cfg: Any) -> Dict[str, float]:
+    """OPTIMIZATION.LR_SCALE checked against the model: {prefix: factor >= 0}, {} when absent."""
+    raw = _cfg_get(optim_cfg, "LR_SCALE", None)
+    if raw is None:
+        return {}
+    if not isinstance(raw, dict):
+        raise ConfigError(f"OPTIMIZATION.LR_SCALE must map module prefixes to factors "
+                          f"(e.g. {{backbone_3d: 0.1}}), got {raw!r}")
+    names = [name for name, p in model.named_parameters() if p.requires_grad]
+    scales: Dict[str, float] = {}
+    for prefix, factor in raw.items():
+        if isinstance(factor, bool) or not isinstance(factor, (int, float)) or not factor >= 0:
+            raise ConfigError(f"OPTIMIZATION.LR_SCALE.{prefix} must be a number >= 0, got {factor!r}")
+        if not any(_under(name, str(prefix)) for name in names):
+            tops = sorted({name.split(".")[0] for name in names})
+            raise ConfigError(f"OPTIMIZATION.LR_SCALE.{prefix} matches no trainable parameter of the model "
+                              f"(its top-level modules: {', '.join(tops)})")
+        scales[str(prefix)] = float(factor)
+    return scales
+
+
+def _under(name: str, prefix: str) -> bool:
+    return name == prefix or name.startswith(prefix + ".")
+
+
+def lr_scale_of(name: str, scales: Dict[str, float]) -> float:
+    """The factor of a module / parameter name: its longest matching prefix in `scales`, else 1."""
+    matches = [prefix for prefix in scales if _under(name, prefix)]
+    return scales[max(matches, key=len)] if matches else 1.0
+
+
+def _scale_groups(params: Sequence[Tuple[str, nn.Parameter]], scales: Dict[str, float]
+                  ) -> Dict[float, List[nn.Parameter]]:
+    """Parameters split by factor, factor 1 first, the others in order of first appearance."""
+    groups: Dict[float, List[nn.Parameter]] = {1.0: []}
+    for name, p in params:
+        groups.setdefault(lr_scale_of(name, scales), []).append(p)
+    return groups
+
+
+def lr_scaled_param_groups(model: nn.Module, scales: Dict[str, float]) -> List[Dict[str, Any]]:
+    """adam_onecycle's groups with LR factors: (factor 1: non-BN, BN), then (non-BN, BN) per other factor.
+
+    Without factors these are exactly `split_bn_param_groups`' two groups (no `lr_scale` key, OpenPCDet's layout).
+    """
+    non_bn, bn = split_bn_param_groups(model)
+    names = {id(p): name for name, p in model.named_parameters()}
+    by_scale_non_bn = _scale_groups([(names[id(p)], p) for p in non_bn], scales)
+    by_scale_bn = _scale_groups([(names[id(p)], p) for p in bn], scales)
+    groups: List[Dict[str, Any]] = []
+    for factor in dict.fromkeys([*by_scale_non_bn, *by_scale_bn]):
+        for params in (by_scale_non_bn.get(factor, []), by_scale_bn.get(factor, [])):
+            if factor == 1.0:
+                groups.append({"params": params, "lr": 0.0})  # groups 0 and 1 always exist, as OpenPCDet's
+            elif params:
+                groups.append({"params": params, "lr": 0.0, "lr_scale": factor})
+    return groups
+
+
+def _plain_param_groups(model: nn.Module, lr: float, scales: Dict[str, float]) -> List[Dict[str, Any]]:
+    """adam / sgd groups: one per factor, with the factor folded into lr and initial_lr."""
+    trainable = [(name, p) for name, p in model.named_parameters() if p.requires_grad]
+    groups = []
+    for factor, params in _scale_groups(trainable, scales).items():
+        if params:
+            groups.append({"params": params, "lr": lr * factor, "initial_lr": lr * factor, "lr_scale": factor})
+    return groups
+
+
+# ----------------------------------------------------------------------------------------------------------
 # OptimWrapper: decoupled ("true") weight decay, lr / mom properties shared by the groups
 # ----------------------------------------------------------------------------------------------------------
 class OptimWrapper:
@@ -91,14 +167,15 @@ class OptimWrapper:
         self.opt = optimizer
         self.true_wd, self.bn_wd = true_wd, bn_wd
         self.wd = float(wd)
+        self._lr_scales = [g.get("lr_scale") for g in optimizer.param_groups]  # the cfg's, kept over a resume
         if true_wd:
             self._set_all("weight_decay", 0.0)
 
     @classmethod
     def create(cls, opt_func: Callable[..., torch.optim.Optimizer], lr: float, model: nn.Module,
-               wd: float, true_wd: bool = True, bn_wd: bool = True) -> "OptimWrapper":
-        non_bn, bn = split_bn_param_groups(model)
-        inner = opt_func([{"params": non_bn, "lr": 0.0}, {"params": bn, "lr": 0.0}])
+               wd: float, true_wd: bool = True, bn_wd: bool = True,
+               lr_scales: Optional[Dict[str, float]] = None) -> "OptimWrapper":
+        inner = opt_func(lr_scaled_param_groups(model, lr_scales or {}))
         wrapper = cls(inner, wd=wd, true_wd=true_wd, bn_wd=bn_wd)
         wrapper.lr = lr
         return wrapper
@@ -121,6 +198,10 @@ class OptimWrapper:
 
     def load_state_dict(self, state_dict: Dict[str, Any]) -> None:
         self.opt.load_state_dict(state_dict)
+        for group, factor in zip(self.opt.param_groups, self._lr_scales):
+            group.pop("lr_scale", None)
+            if factor is not None:
+                group["lr_scale"] = factor
         if self.true_wd:
             self._set_all("weight_decay", 0.0)
 
@@ -147,11 +228,13 @@ class OptimWrapper:
 
     @property
     def lr(self) -> float:
+        """The schedule's LR: group 0's (factor 1 under OPTIMIZATION.LR_SCALE)."""
         return self.opt.param_groups[0]["lr"]
 
     @lr.setter
     def lr(self, value: float) -> None:
-        self._set_all("lr", float(value))
+        for group in self.opt.param_groups:
+            group["lr"] = float(value) * group.get("lr_scale", 1.0)
 
     @property
     def mom(self) -> float:
@@ -178,11 +261,15 @@ def build_optimizer(model: nn.Module, optim_cfg: Any) -> Optimizer:
     name = _cfg_get(optim_cfg, "OPTIMIZER", required=True)
     lr = float(_cfg_get(optim_cfg, "LR", required=True))
     wd = float(_cfg_get(optim_cfg, "WEIGHT_DECAY", 0.0))
+    if name not in OPTIMIZERS:
+        raise ConfigError(f"OPTIMIZATION.OPTIMIZER '{name}' is not supported; expected one of {', '.join(OPTIMIZERS)}")
+    scales = read_lr_scales(model, optim_cfg)
+    params = _plain_param_groups(model, lr, scales) if scales else model.parameters()
     if name == "adam":
-        return torch.optim.Adam(model.parameters(), lr=lr, weight_decay=wd)
+        return torch.optim.Adam(params, lr=lr, weight_decay=wd)
     if name == "sgd":
         momentum = float(_cfg_get(optim_cfg, "MOMENTUM", required=True))
-        return torch.optim.SGD(model.parameters(), lr=lr, weight_decay=wd, momentum=momentum)
+        return torch.optim.SGD(params, lr=lr, weight_decay=wd, momentum=momentum)
     if name == "adam_onecycle":
         betas = tuple(float(b) for b in _cfg_get(optim_cfg, "BETAS", (0.9, 0.99)))
         if len(betas) != 2:
@@ -191,8 +278,8 @@ def build_optimizer(model: nn.Module, optim_cfg: Any) -> Optimizer:
         def adam(groups: List[Dict[str, Any]]) -> torch.optim.Optimizer:
             return torch.optim.Adam(groups, betas=betas)
 
-        return OptimWrapper.create(adam, 3e-3, model, wd=wd, true_wd=True, bn_wd=True)
-    raise ConfigError(f"OPTIMIZATION.OPTIMIZER '{name}' is not supported; expected one of {', '.join(OPTIMIZERS)}")
+        return OptimWrapper.create(adam, 3e-3, model, wd=wd, true_wd=True, bn_wd=True, lr_scales=scales)
+    raise AssertionError(name)  # unreachable: checked against OPTIMIZERS above
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -294,9 +381,12 @@ class CosineWarmupLR(_IterationScheduler):
     def __init__(self, optimizer: torch.optim.Optimizer, base_lr: float, t_max: int, eta_min: float = 0.0):
         super().__init__(optimizer, base_lr)
         self.t_max, self.eta_min = max(int(t_max), 1), float(eta_min)
+        self.ref_lr = float(base_lr)
 
     def lr_at(self, base_lr: float, it: int) -> float:
-        return self.eta_min + (base_lr - self.eta_min) * (1.0 - math.cos(math.pi * it / self.t_max)) / 2.0
+        # a group scaled by OPTIMIZATION.LR_SCALE warms up from its own share of eta_min
+        eta_min = self.eta_min if base_lr == self.ref_lr else self.eta_min * base_lr / self.ref_lr
+        return eta_min + (base_lr - eta_min) * (1.0 - math.cos(math.pi * it / self.t_max)) / 2.0
 
 
 Scheduler = Union[OneCycle, LambdaStepLR, CosineWarmupLR]
@@ -328,6 +418,15 @@ def build_scheduler(optimizer: Optimizer, total_iters_each_epoch: int, total_epo
         eta_min = lr / float(_cfg_get(optim_cfg, "DIV_FACTOR", required=True))
         warmup = CosineWarmupLR(optimizer, lr, warmup_iters, eta_min)
     return scheduler, warmup
+
+
+def describe_lr_scales(optimizer: Optimizer) -> str:
+    """One log line: parameter tensors per LR factor (OPTIMIZATION.LR_SCALE)."""
+    counts: Dict[float, int] = {}
+    for group in optimizer.param_groups:
+        factor = group.get("lr_scale", 1.0)
+        counts[factor] = counts.get(factor, 0) + len(group["params"])
+    return "OPTIMIZATION.LR_SCALE: " + ", ".join(f"{n} parameter tensors at {f:g} x LR" for f, n in counts.items())
 
 
 def current_lr(optimizer: Optimizer) -> float:

@@ -15,7 +15,7 @@ from pcdet_trail.engine.amp import log_once, resolve_amp
 from pcdet_trail.engine.eval_utils import repeat_eval_ckpt
 from pcdet_trail.engine.experiment import (RunContext, copy_cfg_file, experiment_dir, log_run_header, make_logger,
                                            per_process_batch_size, require_file, setup_run, timestamp)
-from pcdet_trail.engine.optimization import build_optimizer, build_scheduler
+from pcdet_trail.engine.optimization import build_optimizer, build_scheduler, describe_lr_scales
 from pcdet_trail.engine.tb_logger import create_summary_writer
 from pcdet_trail.engine.train_utils import (TrainSettings, TrainStats, load_with_optimizer, remove_stale_temp_files,
                                             resume_from_latest, train_model)
@@ -104,6 +104,8 @@ def main(args: argparse.Namespace, cfg: Any) -> Dict[str, Any]:
     train_set, train_loader, train_sampler = _build_data(cfg, args, ctx, logger, training=True)
     model = _build_model(cfg, args, ctx, train_set, logger)
     optimizer = build_optimizer(model, cfg.OPTIMIZATION)
+    if cfg.OPTIMIZATION.get("LR_SCALE"):
+        logger.info(describe_lr_scales(optimizer))
     start_iter, start_epoch = _load_weights(model, optimizer, args, ckpt_dir, ctx, logger)
     model.train()  # before DDP, to support fixed parameters
     if ctx.distributed:
