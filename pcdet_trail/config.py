@@ -11,7 +11,7 @@ from __future__ import annotations
 import ast
 import logging
 from pathlib import Path
-from typing import Any, List, Optional, Sequence, Union
+from typing import Any, List, Optional, Sequence, Tuple, Union
 
 import yaml
 from easydict import EasyDict
@@ -137,12 +137,20 @@ def _literal_or_none(raw: str, kind: type) -> Any:
     return value if isinstance(value, kind) else None
 
 
-def _set_dict_from_string(target: EasyDict, raw: str, key: str) -> None:
-    """`k1:v1,k2:v2` updates existing sub-keys of a dict (OpenPCDet's EasyDict branch)."""
+def _dict_items(raw: str, key: str) -> List[Tuple[str, str]]:
+    """`k1:v1,k2:v2` as [(k1, v1), (k2, v2)], the values still strings."""
+    items = []
     for item in raw.split(","):
         if ":" not in item:
             raise ConfigError(f"--set {key}: expected 'subkey:value[,subkey:value]' for a dict, got {raw!r}")
         sub_key, sub_val = item.split(":", 1)
+        items.append((sub_key, sub_val))
+    return items
+
+
+def _set_dict_from_string(target: EasyDict, raw: str, key: str) -> None:
+    """`k1:v1,k2:v2` updates existing sub-keys of a dict (OpenPCDet's EasyDict branch)."""
+    for sub_key, sub_val in _dict_items(raw, key):
         if sub_key not in target:
             raise ConfigError(f"--set {key}: unknown sub-key '{sub_key}' (known: {', '.join(map(str, target))})")
         target[sub_key] = _cast_like(sub_val, target[sub_key], f"{key}.{sub_key}")
@@ -153,13 +161,8 @@ def _new_dict_from_string(raw: str, key: str) -> EasyDict:
     literal = _literal_or_none(raw, dict)
     if literal is not None:
         return EasyDict(literal)
-    value = EasyDict()
-    for item in raw.split(","):
-        if ":" not in item:
-            raise ConfigError(f"--set {key}: expected 'subkey:value[,subkey:value]' for a dict, got {raw!r}")
-        sub_key, sub_val = item.split(":", 1)
-        value[sub_key] = _cast_like(sub_val, None, f"{key}.{sub_key}")
-    return value
+    return EasyDict({sub_key: _cast_like(sub_val, None, f"{key}.{sub_key}")
+                     for sub_key, sub_val in _dict_items(raw, key)})
 
 
 def _set_list_from_string(raw: str, template: list, key: str) -> list:
