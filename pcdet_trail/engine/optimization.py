@@ -264,22 +264,20 @@ def build_optimizer(model: nn.Module, optim_cfg: Any) -> Optimizer:
     if name not in OPTIMIZERS:
         raise ConfigError(f"OPTIMIZATION.OPTIMIZER '{name}' is not supported; expected one of {', '.join(OPTIMIZERS)}")
     scales = read_lr_scales(model, optim_cfg)
-    params = _plain_param_groups(model, lr, scales) if scales else model.parameters()
-    if name == "adam":
-        return torch.optim.Adam(params, lr=lr, weight_decay=wd)
-    if name == "sgd":
+    if name in ("adam", "sgd"):
+        params = _plain_param_groups(model, lr, scales) if scales else model.parameters()
+        if name == "adam":
+            return torch.optim.Adam(params, lr=lr, weight_decay=wd)
         momentum = float(_cfg_get(optim_cfg, "MOMENTUM", required=True))
         return torch.optim.SGD(params, lr=lr, weight_decay=wd, momentum=momentum)
-    if name == "adam_onecycle":
-        betas = tuple(float(b) for b in _cfg_get(optim_cfg, "BETAS", (0.9, 0.99)))
-        if len(betas) != 2:
-            raise ConfigError(f"OPTIMIZATION.BETAS must hold 2 numbers, got {list(betas)}")
+    betas = tuple(float(b) for b in _cfg_get(optim_cfg, "BETAS", (0.9, 0.99)))  # adam_onecycle
+    if len(betas) != 2:
+        raise ConfigError(f"OPTIMIZATION.BETAS must hold 2 numbers, got {list(betas)}")
 
-        def adam(groups: List[Dict[str, Any]]) -> torch.optim.Optimizer:
-            return torch.optim.Adam(groups, betas=betas)
+    def adam(groups: List[Dict[str, Any]]) -> torch.optim.Optimizer:
+        return torch.optim.Adam(groups, betas=betas)
 
-        return OptimWrapper.create(adam, 3e-3, model, wd=wd, true_wd=True, bn_wd=True, lr_scales=scales)
-    raise AssertionError(name)  # unreachable: checked against OPTIMIZERS above
+    return OptimWrapper.create(adam, 3e-3, model, wd=wd, true_wd=True, bn_wd=True, lr_scales=scales)
 
 
 # ----------------------------------------------------------------------------------------------------------
