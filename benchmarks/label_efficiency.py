@@ -458,15 +458,19 @@ class Benchmark:
                 md.append(f"| {LABELS[a]} − {LABELS[b]} | " + " | ".join(
                     _paired(by_variant.get(a, {}).get(r), by_variant.get(b, {}).get(r)) for r in self.args.ratios)
                     + " |")
-            ablations = [v for v in ("scratch",) + ABLATION_VARIANTS if by_variant.get(v, {}).get(0.2)]
-            if [v for v in ablations if v not in ("scratch", "trail")]:
-                md += ["", f"Table-3 axes at 20 % labels ({det}):", "",
-                       "| variant | moderate mAP | Δ vs scratch (paired by seed) |", "|---|---|---|"]
-                base = by_variant.get("scratch", {}).get(0.2)
+            ablations = _table3_variants(by_variant)
+            plots = [self.plot(det, by_variant)]
+            if [v for v in ablations if v not in MAIN_VARIANTS]:
+                md += ["", f"Table-3 axes at 20 % labels ({det}), differences paired by seed:", "",
+                       "| variant | moderate mAP | Δ vs scratch | Δ vs TraIL-Det (k=7) |", "|---|---|---|---|"]
+                scratch, trail = (by_variant.get(v, {}).get(0.2) for v in ("scratch", "trail"))
                 for v in ablations:
-                    md.append(f"| {LABELS[v]} | {_mean_std(by_variant[v][0.2])} | {_paired(by_variant[v][0.2], base)} |")
-            plot = self.plot(det, by_variant)
-            md += ["", f"Plot: `{plot}`", ""]
+                    m_aps = by_variant[v][0.2]
+                    md.append(f"| {LABELS[v]} | {_mean_std(m_aps)} | {_paired(m_aps, scratch)} | "
+                              f"{_paired(m_aps, trail)} |")
+                plots.append(self.plot_table3(det, by_variant, ablations))
+            md += [""] + [f"Plot: `{plot}`" + ("  " if i + 1 < len(plots) else "") for i, plot in enumerate(plots)]
+            md += [""]
         text = "\n".join(md) + "\n"
         (self.out / "results.md").write_text(text)
         print("\n" + text, flush=True)
@@ -506,12 +510,49 @@ class Benchmark:
             ax.set_title(f"{det}: label efficiency on simulated KITTI")
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
-            scaled = "" if self.args.backbone_lr_scale is None else f"_lrs{self.args.backbone_lr_scale:g}"
-            path = self.out / f"label_efficiency_{det}{scaled}.png"
+            path = self.out / f"label_efficiency_{det}{self._plot_suffix()}.png"
             fig.savefig(path, bbox_inches="tight")
         finally:
             plt.close(fig)
         return path
+
+    def plot_table3(self, det: str, by_variant: Dict, variants: List[str]) -> Path:
+        """AP bars of the Table-3 variants at 20 % labels: mean ± std over seeds, one dot per seed."""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
+        try:
+            for x, v in enumerate(variants):
+                ax.bar(x, _mean(by_variant[v][0.2]), yerr=_std(by_variant[v][0.2]), capsize=3, alpha=0.6,
+                       color="0.6" if v in ("scratch", "proposalcontrast") else "tab:blue")
+            seeds = sorted({s for v in variants for s in by_variant[v][0.2]})
+            for seed in seeds:  # one line per seed: the differences are paired by seed
+                xs = [x for x, v in enumerate(variants) if by_variant[v][0.2].get(seed) is not None]
+                ax.plot(xs, [by_variant[variants[x]][0.2][seed] for x in xs], ".-", lw=0.8, markersize=6,
+                        label=f"seed {seed}")
+            ax.legend(fontsize=7)
+            ax.set_xticks(range(len(variants)))
+            ax.set_xticklabels([LABELS[v].replace(" (", "\n(").replace(", ", ",\n") for v in variants], fontsize=7)
+            ax.set_ylabel("moderate mAP, 3D R40 (%)")
+            ax.set_title(f"{det}: Table-3 axes at 20 % labels (bars: mean ± std, lines: seeds)")
+            ax.grid(alpha=0.3, axis="y")
+            path = self.out / f"label_efficiency_{det}_table3{self._plot_suffix()}.png"
+            fig.savefig(path, bbox_inches="tight")
+        finally:
+            plt.close(fig)
+        return path
+
+    def _plot_suffix(self) -> str:
+        return "" if self.args.backbone_lr_scale is None else f"_lrs{self.args.backbone_lr_scale:g}"
+
+
+def _table3_variants(by_variant: Dict) -> List[str]:
+    """The variants with 20 % results in Table-3 order: scratch, TraIL off, then the TraIL-Det axes."""
+    order = ("scratch", "proposalcontrast") + ABLATION_VARIANTS
+    return [v for v in order if by_variant.get(v, {}).get(0.2)]
 
 
 def pretrained_modules(ckpt: Path) -> List[str]:

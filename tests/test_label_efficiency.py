@@ -111,7 +111,15 @@ def test_run_reports_mean_and_std_over_seeds(tmp_path, monkeypatch, jobs):
     text = (bench.out / "results.md").read_text()
     assert "| Scratch | 3.00 ± 1.41 (n=2) | 11.00 ± 1.41 (n=2) |" in text
     assert "| TraIL-Det (k=7) | 8.00 ± 1.41 (n=2) | 16.00 ± 1.41 (n=2) |" in text
-    assert "| TraIL-Det k=5 | 3.00 ± 1.41 (n=2) | +0.00 ± 0.00 (n=2, above in 0/2) |" in text
+    # Table-3 rows in the paper's order (scratch, TraIL off, k = 5, k = 7), each paired with scratch and with k = 7
+    table3 = text[text.index("Table-3 axes"):]
+    rows = [line.split(" | ")[0] for line in table3.splitlines() if line.startswith("| ") and "---" not in line]
+    assert rows == ["| variant", "| Scratch", "| ProposalContrast-style (TraIL off)", "| TraIL-Det k=5",
+                    "| TraIL-Det (k=7)"]
+    assert "| TraIL-Det k=5 | 3.00 ± 1.41 (n=2) | +0.00 ± 0.00 (n=2, above in 0/2) | " \
+           "-5.00 ± 0.00 (n=2, above in 0/2) |" in text
+    assert (bench.out / "label_efficiency_second_table3.png").stat().st_size > 1000
+    assert "Plot: `" + str(bench.out / "label_efficiency_second_table3.png") + "`" in text
     # paired by seed: TraIL-Det is the scratch value + 5 in every seed, so the spread of the differences is 0
     assert "| TraIL-Det (k=7) − Scratch | +5.00 ± 0.00 (n=2, above in 2/2) | +5.00 ± 0.00 (n=2, above in 2/2) |" in text
     assert "100 optimiser steps at every label ratio, i.e. epochs 20%: 25, 100%: 5" in text
