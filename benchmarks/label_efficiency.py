@@ -460,7 +460,7 @@ class Benchmark:
                     + " |")
             ablations = _table3_variants(by_variant)
             plots = [self.plot(det, by_variant)]
-            if [v for v in ablations if v not in MAIN_VARIANTS]:
+            if any(v not in MAIN_VARIANTS for v in ablations):
                 md += ["", f"Table-3 axes at 20 % labels ({det}), differences paired by seed:", "",
                        "| variant | moderate mAP | Δ vs scratch | Δ vs TraIL-Det (k=7) |", "|---|---|---|---|"]
                 scratch, trail = (by_variant.get(v, {}).get(0.2) for v in ("scratch", "trail"))
@@ -517,7 +517,7 @@ class Benchmark:
         return path
 
     def plot_table3(self, det: str, by_variant: Dict, variants: List[str]) -> Path:
-        """AP bars of the Table-3 variants at 20 % labels: mean ± std over seeds, one dot per seed."""
+        """AP bars of the Table-3 variants at 20 % labels: mean ± std over seeds, one line per seed."""
         import matplotlib
 
         matplotlib.use("Agg")
