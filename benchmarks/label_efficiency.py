@@ -40,6 +40,7 @@ killed half-way resumes from its newest checkpoint (scripts/train.py's auto-resu
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
@@ -489,13 +490,8 @@ class Benchmark:
         return f"{self.sizes.finetune_iters} optimiser steps at every label ratio, i.e. epochs {epochs}"
 
     def plot(self, det: str, by_variant: Dict) -> Path:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
-        try:
+        path = self.out / f"label_efficiency_{det}{self._plot_suffix()}.png"
+        with _saved_axes(path, figsize=(6, 4)) as ax:
             ratios = list(self.args.ratios)
             for v in MAIN_VARIANTS:
                 means = [_mean(by_variant.get(v, {}).get(r)) for r in ratios]
@@ -510,21 +506,12 @@ class Benchmark:
             ax.set_title(f"{det}: label efficiency on simulated KITTI")
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
-            path = self.out / f"label_efficiency_{det}{self._plot_suffix()}.png"
-            fig.savefig(path, bbox_inches="tight")
-        finally:
-            plt.close(fig)
         return path
 
     def plot_table3(self, det: str, by_variant: Dict, variants: List[str]) -> Path:
         """AP bars of the Table-3 variants at 20 % labels: mean ± std over seeds, one line per seed."""
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
-        try:
+        path = self.out / f"label_efficiency_{det}_table3{self._plot_suffix()}.png"
+        with _saved_axes(path, figsize=(7, 4)) as ax:
             for x, v in enumerate(variants):
                 ax.bar(x, _mean(by_variant[v][0.2]), yerr=_std(by_variant[v][0.2]), capsize=3, alpha=0.6,
                        color="0.6" if v in ("scratch", "proposalcontrast") else "tab:blue")
@@ -539,14 +526,26 @@ class Benchmark:
             ax.set_ylabel("moderate mAP, 3D R40 (%)")
             ax.set_title(f"{det}: Table-3 axes at 20 % labels (bars: mean ± std, lines: seeds)")
             ax.grid(alpha=0.3, axis="y")
-            path = self.out / f"label_efficiency_{det}_table3{self._plot_suffix()}.png"
-            fig.savefig(path, bbox_inches="tight")
-        finally:
-            plt.close(fig)
         return path
 
     def _plot_suffix(self) -> str:
         return "" if self.args.backbone_lr_scale is None else f"_lrs{self.args.backbone_lr_scale:g}"
+
+
+@contextlib.contextmanager
+def _saved_axes(path: Path, figsize: Tuple[float, float]):
+    """One matplotlib axes (headless backend), saved to `path` when the block ends without error, always closed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=figsize, dpi=110)
+    try:
+        yield ax
+        fig.savefig(path, bbox_inches="tight")
+    finally:
+        plt.close(fig)
 
 
 def _table3_variants(by_variant: Dict) -> List[str]:
