@@ -467,8 +467,9 @@ class Benchmark:
                 scratch, trail = (by_variant.get(v, {}).get(0.2) for v in ("scratch", "trail"))
                 for v in ablations:
                     m_aps = by_variant[v][0.2]
-                    md.append(f"| {LABELS[v]} | {_mean_std(m_aps)} | {_paired(m_aps, scratch)} | "
-                              f"{_paired(m_aps, trail)} |")
+                    vs_scratch, vs_trail = ("—" if v == ref else _paired(m_aps, base)
+                                            for ref, base in (("scratch", scratch), ("trail", trail)))
+                    md.append(f"| {LABELS[v]} | {_mean_std(m_aps)} | {vs_scratch} | {vs_trail} |")
                 plots.append(self.plot_table3(det, by_variant, ablations))
             md += [""] + [f"Plot: `{plot}`" + ("  " if i + 1 < len(plots) else "") for i, plot in enumerate(plots)]
             md += [""]

@@ -118,6 +118,9 @@ def test_run_reports_mean_and_std_over_seeds(tmp_path, monkeypatch, jobs):
                     "| TraIL-Det (k=7)"]
     assert "| TraIL-Det k=5 | 3.00 ± 1.41 (n=2) | +0.00 ± 0.00 (n=2, above in 0/2) | " \
            "-5.00 ± 0.00 (n=2, above in 0/2) |" in text
+    # a row is not compared with itself
+    assert "| Scratch | 3.00 ± 1.41 (n=2) | — | -5.00 ± 0.00 (n=2, above in 0/2) |" in text
+    assert "| TraIL-Det (k=7) | 8.00 ± 1.41 (n=2) | +5.00 ± 0.00 (n=2, above in 2/2) | — |" in text
     assert (bench.out / "label_efficiency_second_table3.png").stat().st_size > 1000
     assert "Plot: `" + str(bench.out / "label_efficiency_second_table3.png") + "`" in text
     # paired by seed: TraIL-Det is the scratch value + 5 in every seed, so the spread of the differences is 0
