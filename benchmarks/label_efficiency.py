@@ -30,7 +30,8 @@ with the unscaled plan (scratch has nothing pre-trained to protect).
 
 Resumable: every run writes into its own folder and a finished run is recognised by its result file
 (`ckpt/checkpoint_epoch_<E>.pth` for pre-training, `eval/.../result.txt` for fine-tuning) and skipped; a run
-killed half-way resumes from its newest checkpoint (scripts/train.py's auto-resume).
+killed half-way resumes from its newest checkpoint (scripts/train.py's auto-resume). One invocation trains into a results folder
+at a time: a second one is refused (`<out>/.lock`); `--report_only` only reads the runs.
 
     python benchmarks/label_efficiency.py --out output/label_efficiency            # the full run (a night)
     python benchmarks/label_efficiency.py --out /tmp/le --smoke                     # tiny sizes, minutes
@@ -354,6 +355,13 @@ class Benchmark:
             return {}
         if self.args.report_only:
             return self.report_finished(plan)
+        self.out.mkdir(parents=True, exist_ok=True)
+        with _exclusive(self.out):
+            return self._train(t0, plan, total)
+
+    def _train(self, t0: float, plan: Dict[str, List[Tuple[str, float, int]]], total: int) -> Dict:
+        """Simulate, pre-train, fine-tune (finished runs skipped), report; the wall time saved after every run."""
+        dets = list(plan)
         self.simulate()
         self._save_wall(t0)
         results: Dict = {}
@@ -372,7 +380,12 @@ class Benchmark:
                 results.setdefault(d, {}).setdefault(v, {}).setdefault(r, {})[s] = m_ap
                 self._save_wall(t0)
 
-        self._parallel(lambda p: self.pretrain(*p), pretrains)  # every fine-tune's checkpoint first
+        def pretrain(job: Tuple[str, str]) -> None:
+            self.pretrain(*job)
+            with lock:
+                self._save_wall(t0)
+
+        self._parallel(pretrain, pretrains)  # every fine-tune's checkpoint first
         self._parallel(finetune, jobs)
         results = _sorted_results(results)
         (self.out / "results.json").write_text(json.dumps(_jsonable(results), indent=2))
@@ -628,6 +641,36 @@ def _mean_std(by_seed: Optional[Dict]) -> str:
         return "n/a"
     n = len(_values(by_seed))
     return f"{m:.2f} (n=1)" if n == 1 else f"{m:.2f} ± {_std(by_seed):.2f} (n={n})"  # no spread from one seed
+
+
+@contextlib.contextmanager
+def _exclusive(folder: Path):
+    """Hold an exclusive lock on `folder`/.lock while training into it: a second invocation into the same results
+    folder would race on the runs' checkpoints and overwrite the wall-time count, so it is refused with a clear
+    error (no lock where `fcntl` is missing, i.e. on Windows)."""
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    lock_file = folder / ".lock"
+    with open(lock_file, "a+") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            handle.seek(0)
+            holder = handle.read().strip() or "?"
+            raise SystemExit(f"label_efficiency: error: {folder} is in use by another invocation (pid {holder}, "
+                             f"lock {lock_file}); wait for it to finish or choose another --out") from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(str(os.getpid()))
+        handle.flush()
+        try:
+            yield
+        finally:
+            handle.truncate(0)
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def _paired(first: Optional[Dict], second: Optional[Dict]) -> str:

@@ -11,7 +11,8 @@
 # machine and the wall time to BENCHMARKS.md. The driver is benchmarks/label_efficiency.py.
 #
 # Resumable: run the same command again after a kill; finished runs (their result files) are skipped and a
-# run killed half-way resumes from its newest checkpoint.
+# run killed half-way resumes from its newest checkpoint. One invocation per results folder at a time (a second
+# is refused: <out>/.lock).
 #
 #   bash scripts/benchmark_label_efficiency.sh                       # the full run -> output/label_efficiency (~8.5 h)
 #   bash scripts/benchmark_label_efficiency.sh --smoke --out /tmp/le # tiny sizes: checks the pipeline in minutes

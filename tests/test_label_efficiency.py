@@ -161,6 +161,23 @@ def test_report_only_tabulates_the_finished_runs_and_trains_nothing(tmp_path, mo
     assert text in md.read_text()
 
 
+@pytest.mark.skipif(sys.platform == "win32", reason="the results-folder lock uses fcntl (POSIX)")
+def test_a_second_invocation_into_a_folder_in_use_is_refused(tmp_path, monkeypatch):
+    args = le.parse_args(["--out", str(tmp_path / "le"), "--seeds", "0", "--ratios", "1.0", "--ablations",
+                          "--benchmarks_md", str(tmp_path / "BENCHMARKS.md"), "--finetune_iters", "100"])
+    bench = le.Benchmark(args)
+    bench.out.mkdir(parents=True)
+    calls = []
+    _stub_runs(monkeypatch, bench, calls)
+    with le._exclusive(bench.out):  # another invocation holds the folder
+        with pytest.raises(SystemExit, match=r"le is in use by another invocation \(pid \d+"):
+            bench.run()
+    assert calls == []  # refused before any run started
+    bench.run()  # released: the folder can be used again
+    assert len([c for c in calls if c[0] == "finetune"]) == 3
+    assert (bench.out / ".lock").read_text() == ""  # no stale pid left behind
+
+
 def test_a_failed_run_stops_the_benchmark_with_its_log_tail(tmp_path):
     log = tmp_path / "run.log"
     with pytest.raises(SystemExit, match="command failed"):
