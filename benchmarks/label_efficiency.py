@@ -50,6 +50,7 @@ import shlex
 import subprocess
 import sys
 import tempfile
+import textwrap
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -525,7 +526,7 @@ class Benchmark:
     def plot_table3(self, det: str, by_variant: Dict, variants: List[str]) -> Path:
         """AP bars of the Table-3 variants at 20 % labels: mean ± std over seeds, one line per seed."""
         path = self.out / f"label_efficiency_{det}_table3{self._plot_suffix()}.png"
-        with _saved_axes(path, figsize=(7, 4)) as ax:
+        with _saved_axes(path, figsize=(max(7.0, 1.2 * len(variants)), 4.2)) as ax:
             for x, v in enumerate(variants):
                 ax.bar(x, _mean(by_variant[v][0.2]), yerr=_std(by_variant[v][0.2]), capsize=3, alpha=0.6,
                        color="0.6" if v in ("scratch", "proposalcontrast") else "tab:blue")
@@ -536,7 +537,7 @@ class Benchmark:
                         label=f"seed {seed}")
             ax.legend(fontsize=7)
             ax.set_xticks(range(len(variants)))
-            ax.set_xticklabels([LABELS[v].replace(" (", "\n(").replace(", ", ",\n") for v in variants], fontsize=7)
+            ax.set_xticklabels([textwrap.fill(LABELS[v], 11, break_long_words=False) for v in variants], fontsize=7)
             ax.set_ylabel("moderate mAP, 3D R40 (%)")
             ax.set_title(f"{det}: Table-3 axes at 20 % labels (bars: mean ± std, lines: seeds)")
             ax.grid(alpha=0.3, axis="y")
