@@ -30,8 +30,8 @@ with the unscaled plan (scratch has nothing pre-trained to protect).
 
 Resumable: every run writes into its own folder and a finished run is recognised by its result file
 (`ckpt/checkpoint_epoch_<E>.pth` for pre-training, `eval/.../result.txt` for fine-tuning) and skipped; a run
-killed half-way resumes from its newest checkpoint (scripts/train.py's auto-resume). One invocation trains into a results folder
-at a time: a second one is refused (`<out>/.lock`); `--report_only` only reads the runs.
+killed half-way resumes from its newest checkpoint (scripts/train.py's auto-resume). One invocation trains into a
+results folder at a time: a second one is refused (`<out>/.lock`); `--report_only` only reads the runs.
 
     python benchmarks/label_efficiency.py --out output/label_efficiency            # the full run (a night)
     python benchmarks/label_efficiency.py --out /tmp/le --smoke                     # tiny sizes, minutes
