@@ -10,7 +10,7 @@ it also runs the paper's Table 3 axes: k = 5 / 7 / 10 (`DESCRIPTOR.K`), multi-he
 Detectors: SECOND (cfgs/kitti_models/second_tiny.yaml, pre-trained with cfgs/trail_models/second_tiny_kitti.yaml
 on the Waymo-format set; the default, sized for a night on 2 cores) and, with `--detectors pointrcnn` (or
 `second pointrcnn`), PointRCNN (cfgs/kitti_models/pointrcnn_tiny.yaml + cfgs/trail_models/pointrcnn_tiny_kitti.yaml:
-4096 points, half widths; roughly 2x SECOND-tiny's cost per step on a CPU, so a second, longer night).
+4096 points, half widths; about half SECOND-tiny's cost per step on a CPU, and a quarter of its pre-training cost).
 The run list and a time estimate are printed first (`--dry_run` stops there).
 
 Schedule: every fine-tune takes the same number of optimiser steps (`--finetune_iters`, default 800) whatever the
@@ -83,12 +83,13 @@ VARIANTS: Dict[str, Optional[List[str]]] = {
     "trail_r_trail": ["MODEL.TRAIL.DESCRIPTOR.RING_RESTRICTED", "True"],
 }
 # Rough seconds per training step (batch 2) on 2 idle cores, for the time estimate printed before a run:
-# SECOND-tiny ~1 s (0.7 steps/s per job with --jobs 2); PointRCNN-tiny ~2 s (1.4 s for a batch of 1 at 1 thread
-# on a loaded machine in the smoke run, 2026-12-18).
-SEC_PER_ITER = {"second": 1.0, "pointrcnn": 2.0}
+# SECOND-tiny ~1 s (0.7 steps/s per job with --jobs 2); PointRCNN-tiny ~0.55 s (0.67-0.77 s per step per job at
+# 1 thread with --jobs 2 at benchmark size, 2026-12-18; the smoke run's 1.4 s was a loaded machine).
+SEC_PER_ITER = {"second": 1.0, "pointrcnn": 0.55}
 # pre-training steps (2 scenes = 4 views) at the fine-tuning voxels: SECOND-tiny 3.65 s at 1 thread with --jobs 2
-# (2026-12-18; 0.2 m voxels took 1.8-2.9 s), i.e. ~2.4 s of 2 idle cores; PointRCNN-tiny ~2.8 s at smoke size
-PRETRAIN_SEC_PER_ITER = {"second": 2.4, "pointrcnn": 2.8}
+# (2026-12-18; 0.2 m voxels took 1.8-2.9 s), i.e. ~2.4 s of 2 idle cores; PointRCNN-tiny 0.74-0.80 s per job
+# at benchmark size (52-56 s per 70-step epoch), i.e. ~0.6 s
+PRETRAIN_SEC_PER_ITER = {"second": 2.4, "pointrcnn": 0.6}
 CORES = os.cpu_count() or 1
 # throughput of 2 single-threaded jobs over one 2-thread job (the numba sparse kernels are serial)
 PARALLEL_SPEEDUP = 1.5
@@ -720,7 +721,7 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="default 0 1 2 (--smoke: 0 1)")
     p.add_argument("--ratios", type=float, nargs="+", default=None, help="default 0.2 0.5 1.0 (--smoke: 0.2 1.0)")
     p.add_argument("--detectors", nargs="+", default=None, choices=sorted(DETECTORS),
-                   help="default second (a night); pointrcnn (the tiny cfg) about twice as long")
+                   help="default second (a night); pointrcnn (the tiny cfg) about half as long")
     p.add_argument("--ablations", nargs="*", default=list(ABLATION_VARIANTS), choices=list(ABLATION_VARIANTS),
                    help="Table-3 variants run at 20 %% (default all; none: --ablations)")
     p.add_argument("--pretrain_epochs", type=int, default=None)

@@ -2,7 +2,7 @@
 # The paper's label-efficiency experiment on the simulator (outside CI; sized for a night on 2 CPU cores):
 # pre-train on a Waymo-format simulated set without labels, fine-tune on a KITTI-format simulated set with
 # 20 / 50 / 100 % of the labels — scratch vs ProposalContrast-style (TraIL off) vs TraIL-Det, 3 seeds, mean ± std
-# of the moderate mAP — for SECOND (`--detectors pointrcnn` runs PointRCNN-tiny instead, about twice as long; the
+# of the moderate mAP — for SECOND (`--detectors pointrcnn` runs PointRCNN-tiny instead, ~4 h; the
 # run list and a time estimate are printed first), plus the paper's Table 3 axes (k = 5 / 7 / 10, multi-head
 # on / off, R-TraIL on / off) at 20 %. Every fine-tune takes 800 optimiser steps whatever its label ratio
 # (`--finetune_iters`; `--finetune_epochs N` for N epochs at every ratio instead). Writes results.md, results.json,

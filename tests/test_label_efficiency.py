@@ -201,7 +201,7 @@ def test_default_sizes_and_jobs_fit_a_night_on_two_cores():
     bench = le.Benchmark(args)
     assert bench.sizes.finetune_iters == 800 and len(bench.finetune_runs("second")) == 27 + 12
     if le.CORES >= 2:
-        assert bench.estimate_hours("second") <= 10.0
+        assert bench.estimate_hours("second") <= 10.0 and bench.estimate_hours("pointrcnn") <= 10.0
 
 
 def test_pretraining_takes_the_fine_tuning_voxels_by_default(tmp_path):
