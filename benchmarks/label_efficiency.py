@@ -10,7 +10,7 @@ it also runs the paper's Table 3 axes: k = 5 / 7 / 10 (`DESCRIPTOR.K`), multi-he
 Detectors: SECOND (cfgs/kitti_models/second_tiny.yaml, pre-trained with cfgs/trail_models/second_tiny_kitti.yaml
 on the Waymo-format set; the default, sized for a night on 2 cores) and, with `--detectors pointrcnn` (or
 `second pointrcnn`), PointRCNN (cfgs/kitti_models/pointrcnn_tiny.yaml + cfgs/trail_models/pointrcnn_tiny_kitti.yaml:
-4096 points, half widths; about half SECOND-tiny's cost per step on a CPU, and a quarter of its pre-training cost).
+4096 points, half widths; about half SECOND-tiny's cost per fine-tuning step on a CPU, a fifth per pre-training step).
 The run list and a time estimate are printed first (`--dry_run` stops there).
 
 Schedule: every fine-tune takes the same number of optimiser steps (`--finetune_iters`, default 800) whatever the
