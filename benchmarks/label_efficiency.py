@@ -5,7 +5,8 @@ Pre-train on a Waymo-format simulated set (no labels), fine-tune on a KITTI-form
 (`MODEL.TRAIL.DESCRIPTOR.ENABLED False`: backbone features only) and TraIL-Det — over several seeds, and report
 the mean +- std of the moderate mAP (3D AP at R40 over Car / Pedestrian / Cyclist, KITTI evaluator). At 20 %
 it also runs the paper's Table 3 axes: k = 5 / 7 / 10 (`DESCRIPTOR.K`), multi-head attention off
-(`MAE.NUM_HEADS 1`) and R-TraIL (`DESCRIPTOR.RING_RESTRICTED True`).
+(`MAE.NUM_HEADS 1`) and R-TraIL (`DESCRIPTOR.RING_RESTRICTED True`), for the detectors of `--ablation_detectors`
+(default SECOND: the paper ablates one voxel detector, CenterPoint on WOD 20 %).
 
 Detectors: SECOND (cfgs/kitti_models/second_tiny.yaml, pre-trained with cfgs/trail_models/second_tiny_kitti.yaml
 on the Waymo-format set; the default, sized for a night on 2 cores) and, with `--detectors pointrcnn` (or
@@ -109,7 +110,8 @@ class Sizes:
     pretrain_epochs: int
     finetune_epochs: int  # used when finetune_iters is None
     batch: int
-    finetune_iters: Optional[int] = None  # the same optimiser steps at every label ratio (epochs = ceil(iters / steps per epoch))
+    # the same optimiser steps at every label ratio (epochs = ceil(iters / steps per epoch))
+    finetune_iters: Optional[int] = None
 
     def finetune_epochs_for(self, ratio: float) -> int:
         """Fine-tuning epochs at `ratio`: `finetune_epochs`, or enough epochs for `finetune_iters` steps."""
@@ -205,7 +207,7 @@ class Benchmark:
         for s in self.args.seeds:
             for r in self.args.ratios:
                 runs += [(v, r, s) for v in MAIN_VARIANTS]
-                if r == 0.2:
+                if r == 0.2 and detector in self.args.ablation_detectors:
                     runs += [(v, r, s) for v in self.args.ablations if v != "trail"]
         return runs
 
@@ -235,7 +237,7 @@ class Benchmark:
                 continue
             _run([self.py, "-m", "pcdet_trail.datasets.synthetic", "--out", root, "--format", fmt, "--frames", frames,
                   "--seed", seed, "--create_infos", *extra], self.out / "logs" / f"simulate_{fmt}.log")
-            (root / ".stamp").write_text(stamp)
+            _atomic_write(root / ".stamp", stamp)
 
     def waymo_pretrain_data_cfg(self, detector: str) -> Dict:
         """DATA_CONFIG of a TrailPretrain cfg of the detector's backbone reading the Waymo-format set: the KITTI
@@ -328,7 +330,8 @@ class Benchmark:
         result = self.finetune_result(detector, variant, ratio, seed)
         if result.is_file():
             return result
-        sets = ["DATA_CONFIG.DATA_PATH", self.kitti, "DATA_CONFIG.LABEL_RATIO", ratio, "DATA_CONFIG.LABEL_RATIO_SEED", seed]
+        sets = ["DATA_CONFIG.DATA_PATH", self.kitti, "DATA_CONFIG.LABEL_RATIO", ratio,
+                "DATA_CONFIG.LABEL_RATIO_SEED", seed]
         extra = []
         if VARIANTS[variant] is not None:
             ckpt = self.pretrain(detector, variant)
@@ -390,7 +393,7 @@ class Benchmark:
         self._parallel(pretrain, pretrains)  # every fine-tune's checkpoint first
         self._parallel(finetune, jobs)
         results = _sorted_results(results)
-        (self.out / "results.json").write_text(json.dumps(_jsonable(results), indent=2))
+        _atomic_write(self.out / "results.json", json.dumps(_jsonable(results), indent=2))
         self.report(results, self._save_wall(t0), time.time() - t0)
         return results
 
@@ -434,7 +437,7 @@ class Benchmark:
         if not hasattr(self, "_wall_base"):
             self._wall_base = self._spent_wall()
         total = self._wall_base + (time.time() - t0)
-        (self.out / "wall_time_s.json").write_text(json.dumps({"done": total}))
+        _atomic_write(self.out / "wall_time_s.json", json.dumps({"done": total}))
         return total
 
     def _spent_wall(self) -> float:
@@ -489,14 +492,13 @@ class Benchmark:
             md += [""] + [f"Plot: `{plot}`" + ("  " if i + 1 < len(plots) else "") for i, plot in enumerate(plots)]
             md += [""]
         text = "\n".join(md) + "\n"
-        (self.out / "results.md").write_text(text)
+        _atomic_write(self.out / "results.md", text)
         print("\n" + text, flush=True)
         bench_md = Path(self.args.benchmarks_md)
         bench_md.parent.mkdir(parents=True, exist_ok=True)
-        with open(bench_md, "a") as f:
-            if bench_md.stat().st_size == 0:
-                f.write("# Benchmarks (appended by the long benchmark scripts)\n\n")
-            f.write(text + "\n")
+        before = bench_md.read_text() if bench_md.is_file() else ""
+        before = before or "# Benchmarks (appended by the long benchmark scripts)\n\n"
+        _atomic_write(bench_md, before + text + "\n")  # a kill mid-write leaves the old file, not half a report
         print(f"[label_efficiency] appended to {bench_md}", flush=True)
 
     def _schedule_text(self) -> str:
@@ -721,15 +723,19 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="default 0 1 2 (--smoke: 0 1)")
     p.add_argument("--ratios", type=float, nargs="+", default=None, help="default 0.2 0.5 1.0 (--smoke: 0.2 1.0)")
     p.add_argument("--detectors", nargs="+", default=None, choices=sorted(DETECTORS),
-                   help="default second (a night); pointrcnn (the tiny cfg) about half as long")
+                   help="default second (a night); pointrcnn (the tiny cfg): ~2.5 h")
     p.add_argument("--ablations", nargs="*", default=list(ABLATION_VARIANTS), choices=list(ABLATION_VARIANTS),
                    help="Table-3 variants run at 20 %% (default all; none: --ablations)")
+    p.add_argument("--ablation_detectors", nargs="*", default=["second"], choices=sorted(DETECTORS),
+                   help="detectors the Table-3 variants run for (default second: the paper ablates one voxel "
+                        "detector, CenterPoint on WOD 20 %%; --ablation_detectors second pointrcnn for both)")
     p.add_argument("--pretrain_epochs", type=int, default=None)
     p.add_argument("--finetune_epochs", type=int, default=None)
     p.add_argument("--finetune_iters", type=int, default=None,
                    help="optimiser steps per fine-tuning run at every label ratio (epochs follow); the default sizes "
                         "use this")
-    p.add_argument("--kitti_frames", type=int, default=None, help="KITTI-format frames simulated (half train, half val)")
+    p.add_argument("--kitti_frames", type=int, default=None,
+                   help="KITTI-format frames simulated (half train, half val)")
     p.add_argument("--waymo_frames", type=int, default=None, help="Waymo-format frames simulated for pre-training")
     p.add_argument("--jobs", type=int, default=min(2, CORES),
                    help="runs at a time, the cores split between them (default 2, 1 on a 1-core machine: on 2 cores "

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import sys
 import threading
 import time
@@ -44,6 +45,18 @@ def test_run_order_is_seed_major_with_ablations_at_20_percent():
     assert runs[:4] == [("scratch", 0.2, 0), ("proposalcontrast", 0.2, 0), ("trail", 0.2, 0), ("trail_k5", 0.2, 0)]
     assert [s for _, _, s in runs] == [0] * 7 + [1] * 7  # a killed run has finished whole seeds first
     assert ("trail_k5", 1.0, 0) not in runs and runs.count(("trail", 0.2, 1)) == 1
+
+
+def test_table3_axes_run_for_second_only_unless_asked():
+    """The paper ablates one voxel detector (CenterPoint on WOD 20 %): Table-3 rows for SECOND by default."""
+    plain = le.Benchmark(le.parse_args(["--detectors", "second", "pointrcnn", "--seeds", "0", "--ratios", "0.2"]))
+    assert [v for v, _, _ in plain.finetune_runs("pointrcnn")] == list(le.MAIN_VARIANTS)
+    assert plain.pretrain_variants("pointrcnn") == ["proposalcontrast", "trail"]
+    assert ("trail_k10", 0.2, 0) in plain.finetune_runs("second")
+    both = le.Benchmark(le.parse_args(["--detectors", "pointrcnn", "--seeds", "0", "--ratios", "0.2",
+                                       "--ablation_detectors", "second", "pointrcnn"]))
+    assert ("trail_r_trail", 0.2, 0) in both.finetune_runs("pointrcnn")
+    assert len(both.pretrain_variants("pointrcnn")) == 6
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -124,7 +137,8 @@ def test_run_reports_mean_and_std_over_seeds(tmp_path, monkeypatch, jobs):
     assert (bench.out / "label_efficiency_second_table3.png").stat().st_size > 1000
     assert "Plot: `" + str(bench.out / "label_efficiency_second_table3.png") + "`" in text
     # paired by seed: TraIL-Det is the scratch value + 5 in every seed, so the spread of the differences is 0
-    assert "| TraIL-Det (k=7) − Scratch | +5.00 ± 0.00 (n=2, above in 2/2) | +5.00 ± 0.00 (n=2, above in 2/2) |" in text
+    assert "| TraIL-Det (k=7) − Scratch | +5.00 ± 0.00 (n=2, above in 2/2) | " \
+           "+5.00 ± 0.00 (n=2, above in 2/2) |" in text
     assert "100 optimiser steps at every label ratio, i.e. epochs 20%: 25, 100%: 5" in text
     assert (bench.out / "label_efficiency_second.png").stat().st_size > 1000
     assert json.loads((bench.out / "results.json").read_text())["second"]["trail"]["1"] == {"0": 15.0, "2": 17.0}
@@ -159,6 +173,29 @@ def test_report_only_tabulates_the_finished_runs_and_trains_nothing(tmp_path, mo
     assert "4 of the 12 runs of this plan finished" in text and "Wall time: 10.0 min" in text
     assert "| TraIL-Det (k=7) − Scratch | +5.00 (n=1, above in 1/1) | n/a |" in text  # seed 0 only
     assert text in md.read_text()
+
+
+def test_a_report_that_fails_to_write_leaves_benchmarks_md_as_it_was(tmp_path, monkeypatch):
+    md = tmp_path / "BENCHMARKS.md"
+    md.write_text("# Benchmarks\n\nearlier results\n")
+    args = le.parse_args(["--out", str(tmp_path / "le"), "--seeds", "0", "--ratios", "1.0", "--ablations",
+                          "--benchmarks_md", str(md), "--finetune_iters", "100"])
+    bench = le.Benchmark(args)
+    bench.out.mkdir(parents=True)
+    _stub_runs(monkeypatch, bench, [])
+    real_replace = os.replace
+
+    def replace_fails_for_benchmarks_md(src, dst):
+        if Path(dst) == md:
+            raise OSError("disk full")
+        real_replace(src, dst)
+
+    monkeypatch.setattr(le.os, "replace", replace_fails_for_benchmarks_md)
+    with pytest.raises(OSError, match="disk full"):
+        bench.run()
+    assert md.read_text() == "# Benchmarks\n\nearlier results\n"  # not half a report
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["BENCHMARKS.md", "le"]  # no temporary file left
+    assert "| Scratch |" in (bench.out / "results.md").read_text()
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="the results-folder lock uses fcntl (POSIX)")
@@ -249,7 +286,8 @@ def test_backbone_lr_scale_fine_tunes_the_pretrained_modules_slower_in_their_own
     import torch
 
     ckpt = tmp_path / "pretrain.pth"
-    torch.save({"model_state": {"backbone_3d.conv.weight": torch.zeros(1), "backbone_2d.blocks.0.weight": torch.zeros(1),
+    torch.save({"model_state": {"backbone_3d.conv.weight": torch.zeros(1),
+                                "backbone_2d.blocks.0.weight": torch.zeros(1),
                                 "trail_head.proj.weight": torch.zeros(1), "global_step": torch.zeros(1)}}, ckpt)
     assert le.pretrained_modules(ckpt) == ["backbone_3d", "backbone_2d"]
     bench = le.Benchmark(le.parse_args(["--out", str(tmp_path / "le"), "--backbone_lr_scale", "0.1", "--dry_run"]))
