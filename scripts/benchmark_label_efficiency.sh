@@ -5,8 +5,8 @@
 # of the moderate mAP — for SECOND (`--detectors pointrcnn` runs PointRCNN-tiny instead, ~2.5 h; the
 # run list and a time estimate are printed first), plus the paper's Table 3 axes (k = 5 / 7 / 10, multi-head
 # on / off, R-TraIL on / off) at 20 % for the detectors of `--ablation_detectors` (default second: the paper
-# ablates one voxel detector; `--ablation_detectors second pointrcnn` adds PointRCNN's, ~3.8 h in all). Every fine-tune takes 800 optimiser steps whatever its label ratio
-# (`--finetune_iters`; `--finetune_epochs N` for N epochs at every ratio instead). Writes results.md, results.json,
+# ablates one voxel detector; `--ablation_detectors second pointrcnn` adds PointRCNN's: its plan ~3.8 h then).
+# Every fine-tune takes 800 optimiser steps whatever its label ratio (`--finetune_iters`; `--finetune_epochs N` for N epochs at every ratio instead). Writes results.md, results.json,
 # label_efficiency_<detector>.png and (once a Table-3 variant has run) label_efficiency_<detector>_table3.png,
 # AP bars at 20 % with a line per seed, to the results folder and appends the tables, the exact command, the
 # machine and the wall time to BENCHMARKS.md. The driver is benchmarks/label_efficiency.py.
