@@ -50,6 +50,7 @@ import platform
 import shlex
 import subprocess
 import sys
+import tempfile
 import textwrap
 import threading
 import time
@@ -596,10 +597,17 @@ def _processors_like(processors: List[Dict], reference: List[Dict]) -> List[Dict
 
 
 def _atomic_write(path: Path, text: str) -> None:
-    """Write `text` through a unique temporary file and a rename (safe with concurrent writers)."""
-    from pcdet_trail.utils.common_utils import atomic_write_bytes
-
-    atomic_write_bytes(path, text.encode())
+    """Write `text` to a unique temporary file next to `path`, then rename it over `path` (safe with concurrent
+    writers: each has its own temporary file)."""
+    fd, tmp = tempfile.mkstemp(dir=str(path.parent), prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
 
 
 def _plain(value):

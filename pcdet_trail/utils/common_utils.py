@@ -6,7 +6,6 @@ import os
 import pickle
 import random
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any, Iterable, Tuple, Union
 
@@ -135,27 +134,16 @@ def get_dist_info() -> Tuple[int, int]:
     return 0, 1
 
 
-_UMASK = os.umask(0)
-os.umask(_UMASK)
-
-
 def atomic_write_bytes(path: Union[str, Path], data: bytes) -> None:
     """Write `data` to `path` through a temporary file and a rename, so no reader sees half a file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    # a unique temporary file per call: concurrent writers (threads of one process too) never share one
-    fd, tmp = tempfile.mkstemp(dir=str(path.parent), prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes it 0600; a plain open() would honour the umask
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
 
 
 def atomic_pickle_dump(obj: Any, path: Union[str, Path]) -> None:
