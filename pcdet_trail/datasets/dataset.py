@@ -65,6 +65,53 @@ def _rotation_z(angle: float) -> np.ndarray:
     return np.array([[cos_a, -sin_a, 0.0], [sin_a, cos_a, 0.0], [0.0, 0.0, 1.0]])
 
 
+def shift_coor_of(dataset_cfg: Any) -> Optional[np.ndarray]:
+    """`DATA_CONFIG.SHIFT_COOR` [dx, dy, dz] as float32 (3,), or None when absent or all zero. The convention of
+    OpenPCDet-based domain-adaptation work (ST3D, `pcdet/datasets/*/..._dataset.py`): points and ground-truth boxes
+    are moved by the vector when a frame is prepared (e.g. [0, 0, 1.6] lifts KITTI's road, 1.6-1.73 m below the
+    sensor, to Waymo's z = 0), and predictions are moved back (`undo_shift_coor`) before evaluation and output, so
+    results stay in the dataset's own frame."""
+    value = dataset_cfg.get("SHIFT_COOR", None) if dataset_cfg is not None else None
+    if value is None:
+        return None
+    try:
+        shift = np.asarray(value, dtype=np.float32).reshape(-1)
+    except (TypeError, ValueError):
+        shift = np.zeros(0)
+    if shift.shape != (3,) or not np.isfinite(shift).all():
+        raise ConfigError(f"DATA_CONFIG.SHIFT_COOR: expected [dx, dy, dz] (three finite numbers, metres), "
+                          f"got {value!r}")
+    return shift if shift.any() else None
+
+
+def apply_shift_coor(data_dict: dict, shift: Optional[np.ndarray]) -> dict:
+    """Points (M, 3 + C) and gt_boxes (N, 7+) moved by `shift` (3,); records it as 'shift_coor'."""
+    if shift is None:
+        return data_dict
+    if data_dict.get("points", None) is not None:
+        points = data_dict["points"].copy()
+        points[:, 0:3] += shift.astype(points.dtype)
+        data_dict["points"] = points
+    if data_dict.get("gt_boxes", None) is not None and len(data_dict["gt_boxes"]):
+        boxes = data_dict["gt_boxes"].copy()
+        boxes[:, 0:3] += shift.astype(boxes.dtype)
+        data_dict["gt_boxes"] = boxes
+    data_dict["shift_coor"] = shift
+    return data_dict
+
+
+def undo_shift_coor(pred_dicts: List[dict], shift: Optional[np.ndarray]) -> List[dict]:
+    """Predictions back in the dataset's frame: `pred_boxes[:, :3] - shift` (copies; the model's dicts are kept)."""
+    if shift is None:
+        return pred_dicts
+    out = []
+    for pred in pred_dicts:
+        boxes = pred["pred_boxes"].clone()
+        boxes[:, 0:3] -= torch.as_tensor(shift, dtype=boxes.dtype, device=boxes.device)
+        out.append({**pred, "pred_boxes": boxes})
+    return out
+
+
 class DatasetTemplate(torch_data.Dataset):
     def __init__(self, dataset_cfg=None, class_names: Optional[List[str]] = None, training: bool = True,
                  root_path: Optional[Union[str, Path]] = None, logger: Optional[logging.Logger] = None):
@@ -97,6 +144,7 @@ class DatasetTemplate(torch_data.Dataset):
         self.depth_downsample_factor = getattr(self.data_processor, "depth_downsample_factor", None)
         # TraIL-Det pre-training: two paired views per frame (pcdet_trail/trail/views.py)
         self.trail_views = trail_views_config(self.dataset_cfg) if self.training else None
+        self.shift_coor = shift_coor_of(self.dataset_cfg)
 
     @property
     def mode(self) -> str:
@@ -194,6 +242,8 @@ class DatasetTemplate(torch_data.Dataset):
             matrix[:3, :3] *= data_dict["noise_scale"]
         if "noise_translate" in data_dict:
             matrix[:3, 3] = np.asarray(data_dict["noise_translate"]).reshape(3)
+        if "shift_coor" in data_dict:  # DATA_CONFIG.SHIFT_COOR, applied after the augmentation
+            matrix[:3, 3] += np.asarray(data_dict["shift_coor"]).reshape(3)
         data_dict["lidar_aug_matrix"] = matrix
         return data_dict
 
@@ -243,11 +293,13 @@ class DatasetTemplate(torch_data.Dataset):
         points = data_dict.get("points", None)
         if points is not None and len(points) == 0:
             return self._skip_frame(data_dict, "empty point cloud")
+        shift = getattr(self, "shift_coor", None)
         if self.training and getattr(self, "trail_views", None) is not None:
+            data_dict = apply_shift_coor(data_dict, shift)  # the views are drawn in the shifted frame
             return prepare_paired_views(self, data_dict)  # {'trail_views': [view0, view1]}
         if self.training:
-            data_dict = self._augment(data_dict)
-        data_dict = self.set_lidar_aug_matrix(data_dict)
+            data_dict = self._augment(data_dict)  # in the dataset's own frame, where its gt database lives
+        data_dict = self.set_lidar_aug_matrix(apply_shift_coor(data_dict, shift))
         if data_dict.get("gt_boxes", None) is not None:
             data_dict = self._append_class_column(data_dict)
         if data_dict.get("points", None) is not None:

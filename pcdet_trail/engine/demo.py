@@ -13,7 +13,7 @@ from typing import Any, Dict, List, Optional, Tuple
 import numpy as np
 import torch
 
-from pcdet_trail.datasets.dataset import DatasetTemplate
+from pcdet_trail.datasets.dataset import DatasetTemplate, undo_shift_coor
 from pcdet_trail.engine.experiment import require_file, select_device
 from pcdet_trail.engine.viewer3d import save_viewer_html
 from pcdet_trail.engine.visualization import save_bev_png
@@ -98,8 +98,13 @@ def _predict(model: torch.nn.Module, dataset: DemoDataset, device: torch.device)
         load_data_to_device(batch, device)
         with torch.no_grad():
             pred_dicts, _ = model.forward(batch)
+        shift = getattr(dataset, "shift_coor", None)  # DATA_CONFIG.SHIFT_COOR: shown in the file's own frame
+        pred_dicts = undo_shift_coor(pred_dicts, shift)
         pred = {k: v.detach().cpu().numpy() for k, v in pred_dicts[0].items() if isinstance(v, torch.Tensor)}
-        pred.update(frame_id=str(batch["frame_id"][0]), points=batch["points"][:, 1:].cpu().numpy())
+        points = batch["points"][:, 1:].cpu().numpy()
+        if shift is not None:
+            points[:, 0:3] -= shift
+        pred.update(frame_id=str(batch["frame_id"][0]), points=points)
         outputs.append(pred)
     return outputs
 

@@ -22,6 +22,7 @@ import tqdm
 from pcdet_trail.config import cfg as global_cfg
 from pcdet_trail.engine import dist as dist_utils
 from pcdet_trail.engine.amp import AmpContext, log_once
+from pcdet_trail.datasets.dataset import undo_shift_coor
 from pcdet_trail.engine.tb_logger import create_summary_writer
 from pcdet_trail.models import load_data_to_device
 from pcdet_trail.utils.checkpoint import check_checkpoint_matches
@@ -84,6 +85,7 @@ def _infer_batches(cfg: Any, model: torch.nn.Module, dataloader: Any, rank: int,
             timer.update((time.time() - start) * 1000.0)
         disp_dict: Dict[str, Any] = {}
         statistics_info(cfg, ret_dict, metric, disp_dict)
+        pred_dicts = undo_shift_coor(pred_dicts, getattr(dataset, "shift_coor", None))  # DATA_CONFIG.SHIFT_COOR
         det_annos += dataset.generate_prediction_dicts(batch_dict, pred_dicts, dataset.class_names,
                                                        output_path=save_dir)
         if infer_time:

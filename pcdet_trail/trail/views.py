@@ -21,6 +21,7 @@ flattens the pairs, batch element b = 2·scene + view, and adds (besides the usu
 
 * `trail_centers` (B, N, 3): the centres in view b's coordinates;
 * `trail_center_index` (B, N): their indices in the original (loaded) cloud, equal for b = 2s and 2s + 1;
+* `trail_center_on_plane` (B, N) float 0/1: the centre lies on the RANSAC road plane (pre-training health);
 * `trail_point_index` (sum M_b,): the original index of every row of `points`;
 * `trail_view` (B,): 0 or 1; `lidar_aug_matrix` (B, 4, 4): view b = M_b @ original (homogeneous xyz).
 """
@@ -35,7 +36,7 @@ from ..utils import common_utils
 from ..utils.errors import ConfigError
 from .proposals import bev_farthest_point_sample, ego_mask, ransac_ground_mask
 
-_AUG_KEYS = {"FLIP_X", "FLIP_Y", "ROT_RANGE", "SCALE_RANGE", "DROPOUT", "MAX_POINTS"}
+_AUG_KEYS = {"FLIP_X", "FLIP_Y", "ROT_RANGE", "SCALE_RANGE", "TRANSLATE_STD", "DROPOUT", "MAX_POINTS"}
 _GROUND_KEYS = {"ENABLED", "DISTANCE_THRESHOLD", "MAX_TRIALS", "FIT_POINTS", "MARK_RATIO", "SEED"}
 _TOP_KEYS = {"ENABLED", "SHARED_AUG", "VIEW_AUG", "NUM_RESERVED", "CENTRAL_RATIO", "EGO_HALF_SIZE", "GROUND",
              "NUM_PROPOSALS", "MAX_OVERLAP"}
@@ -53,12 +54,23 @@ def _range_pair(value: Any, where: str) -> Tuple[float, float]:
     return float(value[0]), float(value[1])
 
 
+def _translate_std(value: Any, where: str) -> Tuple[float, float, float]:
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        value = [value] * 3
+    if not isinstance(value, (list, tuple)) or len(value) != 3 or any(float(v) < 0 for v in value):
+        raise ConfigError(f"{where}: expected [std_x, std_y, std_z] (metres, >= 0) or one number, got {value!r}")
+    return tuple(float(v) for v in value)
+
+
 @dataclass
 class AugConfig:
     flip_x: bool = True  # y -> -y with p = 0.5 (OpenPCDet's "flip along x")
     flip_y: bool = True  # x -> -x with p = 0.5
     rot_range: Tuple[float, float] = (-np.pi, np.pi)
     scale_range: Tuple[float, float] = (0.5, 1.5)
+    # N(0, std) shift per axis after rotation and scaling (OpenPCDet's NOISE_TRANSLATE_STD); the one view change
+    # that leaves every box's heading and size as it was (see docs/trail_method.md, "View augmentation")
+    translate_std: Tuple[float, float, float] = (0.0, 0.0, 0.0)
     dropout: float = 0.0  # fraction of the non-reserved points dropped
     max_points: Optional[int] = None  # cap on the points of a view (reserved first)
 
@@ -73,6 +85,7 @@ class AugConfig:
         out.scale_range = _range_pair(block.get("SCALE_RANGE", out.scale_range), f"{where}.SCALE_RANGE")
         if out.scale_range[0] <= 0:
             raise ConfigError(f"{where}.SCALE_RANGE: expected positive scales, got {list(out.scale_range)}")
+        out.translate_std = _translate_std(block.get("TRANSLATE_STD", out.translate_std), f"{where}.TRANSLATE_STD")
         out.dropout = float(block.get("DROPOUT", out.dropout))
         if not 0.0 <= out.dropout < 1.0:
             raise ConfigError(f"{where}.DROPOUT: expected a fraction in [0, 1), got {out.dropout}")
@@ -137,7 +150,7 @@ def trail_views_config(dataset_cfg: Any) -> Optional[TrailViewsConfig]:
 
 # ------------------------------------------------------------------------------------------- transforms
 def sample_transform(aug: AugConfig, rng: np.random.Generator) -> np.ndarray:
-    """(4, 4) homogeneous matrix: flip x (y -> -y), flip y (x -> -x), rotation about z, uniform scale."""
+    """(4, 4) homogeneous matrix: flip x (y -> -y), flip y (x -> -x), rotation about z, uniform scale, shift."""
     linear = np.eye(3)
     if aug.flip_x and rng.random() < 0.5:
         linear = np.diag([1.0, -1.0, 1.0]) @ linear
@@ -149,6 +162,8 @@ def sample_transform(aug: AugConfig, rng: np.random.Generator) -> np.ndarray:
     linear = linear * rng.uniform(*aug.scale_range)
     matrix = np.eye(4)
     matrix[:3, :3] = linear
+    if any(aug.translate_std):  # no draw when off, so cfgs without the key keep their random streams
+        matrix[:3, 3] = rng.normal(0.0, aug.translate_std)
     return matrix
 
 
@@ -188,20 +203,22 @@ class PairedViews:
     center_index: np.ndarray  # (N,) int64 original indices of the centres
     overlap_index: np.ndarray  # (O,) int64 original indices of the overlap set
     ground: np.ndarray  # (M,) bool ground marks (after MARK_RATIO) of the original cloud
+    plane: np.ndarray  # (M,) bool on the RANSAC road plane (before MARK_RATIO; all False with GROUND off)
     shared_matrix: np.ndarray  # (4, 4): the shared augmentation (base = S @ original)
 
 
 def _centre_candidates(base: np.ndarray, cfg: TrailViewsConfig, point_cloud_range: np.ndarray,
-                       rng: np.random.Generator) -> Tuple[np.ndarray, np.ndarray]:
-    """(allowed (M,) bool, ground marks (M,) bool) on the base (shared-augmented) cloud."""
-    ground = np.zeros(len(base), dtype=bool)
+                       rng: np.random.Generator) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(allowed, ground marks, road plane), each (M,) bool, on the base (shared-augmented) cloud."""
+    plane = np.zeros(len(base), dtype=bool)
+    ground = plane
     if cfg.ground:
         plane = ransac_ground_mask(base[:, :3], cfg.ground_threshold, cfg.ground_max_trials,
                                    cfg.ground_fit_points, cfg.ground_seed)
         ground = plane & (rng.random(len(base)) < cfg.ground_mark_ratio)
     allowed = ~ground & ~ego_mask(base[:, :3], cfg.ego_half_size) & \
         central_mask(base[:, :3], point_cloud_range, cfg.central_ratio)
-    return allowed, ground
+    return allowed, ground, plane
 
 
 def make_paired_views(points: np.ndarray, cfg: TrailViewsConfig, point_cloud_range: Sequence[float],
@@ -210,7 +227,7 @@ def make_paired_views(points: np.ndarray, cfg: TrailViewsConfig, point_cloud_ran
     point_cloud_range = np.asarray(point_cloud_range, dtype=np.float64)
     shared = sample_transform(cfg.shared, rng)
     base = apply_transform(points, shared)
-    allowed, ground = _centre_candidates(base, cfg, point_cloud_range, rng)
+    allowed, ground, plane = _centre_candidates(base, cfg, point_cloud_range, rng)
     central = np.nonzero(central_mask(base[:, :3], point_cloud_range, cfg.central_ratio))[0]
     reserved = rng.choice(central, min(cfg.num_reserved, len(central)), replace=False)
     views, indices, matrices = [], [], []
@@ -235,8 +252,17 @@ def make_paired_views(points: np.ndarray, cfg: TrailViewsConfig, point_cloud_ran
     center_index = overlap[bev_farthest_point_sample(points[overlap, :3], cfg.num_proposals)]
     centers = [view[row_of(index, len(points))[center_index], :3] for view, index in zip(views, indices)]
     return PairedViews(points=views, point_index=indices, matrices=matrices, centers=centers,
-                       center_index=center_index, overlap_index=overlap, ground=ground,
+                       center_index=center_index, overlap_index=overlap, ground=ground, plane=plane,
                        shared_matrix=shared)
+
+
+def _shift_matrix(shift: Optional[np.ndarray]) -> np.ndarray:
+    """(4, 4) translation by DATA_CONFIG.SHIFT_COOR (identity without one), so `lidar_aug_matrix` maps the loaded
+    cloud, not the shifted one, to the view."""
+    matrix = np.eye(4)
+    if shift is not None:
+        matrix[:3, 3] = shift
+    return matrix
 
 
 def row_of(index: np.ndarray, num_points: int) -> np.ndarray:
@@ -285,8 +311,9 @@ def prepare_paired_views(dataset: Any, data_dict: Dict[str, Any]) -> Optional[Di
         view["trail_point_index"] = pairs.point_index[v][match_rows(encoded, view["points"])]
         view["trail_centers"] = pairs.centers[v].astype(np.float32)
         view["trail_center_index"] = pairs.center_index
+        view["trail_center_on_plane"] = pairs.plane[pairs.center_index].astype(np.float32)
         view["trail_view"] = np.int64(v)
-        view["lidar_aug_matrix"] = pairs.matrices[v]
+        view["lidar_aug_matrix"] = pairs.matrices[v] @ _shift_matrix(data_dict.get("shift_coor", None))
         view.pop("gt_names", None)
         views.append(view)
     dataset._consecutive_skips = 0

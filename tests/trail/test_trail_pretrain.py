@@ -97,6 +97,10 @@ def test_pretraining_steps_lower_the_loss(tiny_batch):
     assert all(np.isfinite(losses))
     assert losses[-1] < 0.8 * losses[0] and losses[-1] < losses[-2], losses
     assert tb_dict["trail_valid_neighbours"] > 1.0  # balls hold more than their centre
+    # the health scalars (trail/health.py) are logged every step, in their ranges
+    assert 0.0 < tb_dict["health_emb_std"] <= 1.5 and 1.0 <= tb_dict["health_rank"] <= 256.0  # C = 256 BEV channels
+    assert 0.0 < tb_dict["health_proto_entropy"] <= 1.0 and 0.0 <= tb_dict["health_on_plane"] <= 1.0
+    assert model.collapse_monitor.bad_steps == 0  # a healthy start does not count towards the warning
 
 
 @pytest.mark.parametrize("overrides", [
@@ -116,6 +120,35 @@ def test_cfg_variants_run(tiny_batch, overrides):
     assert torch.isfinite(ret["loss"])
     if not model.trail_cfg.use_trail:
         assert isinstance(model.trail_input, torch.nn.Linear) and model.trail_input.in_features == 256  # no TraIL
+
+
+def test_proposalcontrast_encoder_variant_trains_and_uses_positions(tiny_batch):
+    """ENCODER proposalcontrast with the descriptor off: ProposalContrast's own pre-training (its encoder, not the
+    MAE); its loss falls over a few steps and the relative positions reach the encoder."""
+    cfg, dataset, batch = tiny_batch
+    model_cfg = copy.deepcopy(cfg.MODEL)
+    model_cfg.TRAIL.ENCODER = "proposalcontrast"
+    model_cfg.TRAIL.DESCRIPTOR.ENABLED = False
+    torch.manual_seed(0)
+    model = build_network(model_cfg, len(cfg.CLASS_NAMES), dataset)
+    assert hasattr(model, "trail_pc_encoder") and not hasattr(model, "trail_mae")
+    width = model_cfg.TRAIL.MAE.get("ATTN_CHANNELS", None) or 64 // 4  # the cfg's, else ProposalContrast's C / 4
+    assert model.trail_pc_encoder.query.out_features == width
+    seen = []
+    model.trail_pc_encoder.pos_mlp.register_forward_hook(lambda mod, inp, out: seen.append(inp[0].abs().max()))
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    losses = []
+    model.train()
+    for _ in range(3):
+        ret, _, _ = model(_copy(batch))
+        optimizer.zero_grad()
+        ret["loss"].backward()
+        optimizer.step()
+        losses.append(ret["loss"].item())
+    assert losses[-1] < losses[0] and 0.0 < float(seen[0]) <= model.trail_cfg.radius + 1e-4
+    model_cfg.TRAIL.ENCODER = "pointnet"
+    with pytest.raises(ConfigError, match="MODEL.TRAIL.ENCODER: expected one of"):
+        build_network(model_cfg, 3, dataset)
 
 
 def test_bad_trail_cfg_is_a_one_line_error(tiny_batch):

@@ -93,11 +93,44 @@ def test_too_few_overlap_points_gives_none():
                                    np.random.default_rng(0)) is None
 
 
+def test_translation_views_keep_headings_and_sizes():
+    """TRANSLATE_STD alone: the views differ by a shift only (no flip, rotation or scale), so the distance between
+    any two points, and every box's heading and size, is the same in both views; the shift is drawn per view."""
+    points = _cloud(5)
+    cfg = _cfg(VIEW_AUG={"FLIP_X": False, "FLIP_Y": False, "ROT_RANGE": [0.0, 0.0], "SCALE_RANGE": [1.0, 1.0],
+                         "TRANSLATE_STD": [2.0, 2.0, 0.2]})
+    pairs = views.make_paired_views(points, cfg, RANGE, np.random.default_rng(5))
+    linear = [m[:3, :3] for m in pairs.matrices]
+    np.testing.assert_allclose(linear[0], linear[1], atol=1e-12)  # the shared part only
+    shift = pairs.matrices[1][:3, 3] - pairs.matrices[0][:3, 3]
+    assert np.linalg.norm(shift[:2]) > 0.1 and abs(shift[2]) < 2.0
+    np.testing.assert_allclose(pairs.centers[1] - pairs.centers[0], np.broadcast_to(shift, pairs.centers[0].shape),
+                               atol=1e-4)
+    for v in range(2):
+        np.testing.assert_allclose(pairs.centers[v], _homogeneous(points[pairs.center_index, :3], pairs.matrices[v]),
+                                   atol=1e-4)
+    # off by default: the matrix has no translation part, so older cfgs draw the same views as before
+    plain = views.make_paired_views(points, _cfg(), RANGE, np.random.default_rng(5))
+    assert all(np.allclose(m[:3, 3], 0.0) for m in plain.matrices)
+
+
+def test_centres_on_the_road_plane_are_flagged():
+    points = _cloud(6)
+    pairs = views.make_paired_views(points, _cfg(), RANGE, np.random.default_rng(6))
+    road = np.abs(points[:, 2] + 1.7) < 0.1
+    assert pairs.plane.shape == (len(points),) and pairs.plane[road].mean() > 0.9 and not pairs.plane[~road].all()
+    assert (pairs.ground <= pairs.plane).all()  # the marks are a subset of the plane
+    assert 0 < pairs.plane[pairs.center_index].sum() < len(pairs.center_index)  # unmarked road can be a centre
+
+
 def test_bad_cfg_is_a_one_line_error():
     with pytest.raises(ConfigError, match="TRAIL_VIEWS.VIEW_AUG: unknown key"):
         views.TrailViewsConfig.from_cfg({"VIEW_AUG": {"ROTATION": [0, 1]}})
     with pytest.raises(ConfigError, match="SCALE_RANGE: expected \\[low, high\\]"):
         views.TrailViewsConfig.from_cfg({"VIEW_AUG": {"SCALE_RANGE": [1.5, 0.5]}})
+    with pytest.raises(ConfigError, match="VIEW_AUG.TRANSLATE_STD: expected \\[std_x, std_y, std_z\\]"):
+        views.TrailViewsConfig.from_cfg({"VIEW_AUG": {"TRANSLATE_STD": [1.0, -1.0, 0.0]}})
+    assert views.TrailViewsConfig.from_cfg({"VIEW_AUG": {"TRANSLATE_STD": 0.5}}).view.translate_std == (0.5,) * 3
 
 
 # ------------------------------------------------------------------------------------ dataset pipeline
@@ -128,6 +161,8 @@ def _check_batch(batch: dict, load_original, num_scenes: int, num_proposals: int
     assert batch["trail_view"].tolist() == [0, 1] * num_scenes
     for s in range(num_scenes):
         np.testing.assert_array_equal(batch["trail_center_index"][2 * s], batch["trail_center_index"][2 * s + 1])
+        np.testing.assert_array_equal(batch["trail_center_on_plane"][2 * s], batch["trail_center_on_plane"][2 * s + 1])
+    assert batch["trail_center_on_plane"].shape == (2 * num_scenes, num_proposals)
     for b in range(batch["batch_size"]):
         original = load_original(batch["frame_id"][b])
         matrix = batch["lidar_aug_matrix"][b]

@@ -15,6 +15,8 @@ centre and its K neighbours -> TraIL rows of the K neighbours (PDD(k), resized t
 IPD + ICS losses. `MODEL.TRAIL` keys (defaults in `TrailPretrainConfig`):
 
     NSAMPLE 16, RADIUS 1.0, NEIGHBOUR_POOL 65536,
+    ENCODER mae (the TraIL MAE of trail/mae.py | proposalcontrast: ProposalContrast's one vector-attention layer
+            with its relative-position MLP, trail/pc_encoder.py; width MAE.ATTN_CHANNELS, default D_MODEL / 4),
     DESCRIPTOR: {ENABLED True (False = ProposalContrast-style baseline, backbone features only), K 7,
                  LEXSORT True, NORMALIZE none, RING_RESTRICTED False (R-TraIL), NUM_BEAMS 64, RESIZE [16, 7],
                  CENTER_ROW mean (mean of the rows | first: row 0 of the ball, usually the centre's own row;
@@ -25,6 +27,9 @@ IPD + ICS losses. `MODEL.TRAIL` keys (defaults in `TrailPretrainConfig`):
     HEAD: {HIDDEN 256, EMBED 128, NUM_PROTOTYPES 128},
     LOSS: {ALPHA 1.0, BETA 0.005, TEMPERATURE 0.1, EPSILON 0.03, ITERATIONS 3, ICS_TEMPERATURE null (= TEMPERATURE),
            IPD_FORM code (NT-Xent over both views, ProposalContrast's code) | paper (other view only)}.
+
+Every step also logs the pre-training health scalars of `pcdet_trail/trail/health.py` (`health_emb_std`,
+`health_rank`, `health_proto_entropy`, `health_on_plane`) and warns when the embedding collapses.
 
 It has no predictions (`has_predictions = False`): a training run ends without the after-training
 evaluation, and `forward` returns the loss in eval mode too.
@@ -41,14 +46,16 @@ from pcdet_trail.trail import proposals, transfer  # noqa: F401  (transfer regis
 from pcdet_trail.trail.bev_sampling import bev_bilinear_sample, bev_stride, point_feature_interpolate
 from pcdet_trail.trail.descriptor import ring_index, trail_descriptor
 from pcdet_trail.trail.heads import DSHead
+from pcdet_trail.trail.health import CollapseMonitor, health_scalars
 from pcdet_trail.trail.losses import DSLoss
 from pcdet_trail.trail.mae import TrailMAE
+from pcdet_trail.trail.pc_encoder import ProposalContrastEncoder
 from pcdet_trail.utils.errors import ConfigError
 
 from .detector3d_template import Detector3DTemplate
 
 _BLOCK_KEYS = {
-    "": {"NSAMPLE", "RADIUS", "NEIGHBOUR_POOL", "DESCRIPTOR", "MAE", "HEAD", "LOSS"},
+    "": {"NSAMPLE", "RADIUS", "NEIGHBOUR_POOL", "ENCODER", "DESCRIPTOR", "MAE", "HEAD", "LOSS"},
     "DESCRIPTOR": {"ENABLED", "K", "LEXSORT", "NORMALIZE", "RING_RESTRICTED", "NUM_BEAMS", "RESIZE", "CENTER_ROW"},
     "MAE": {"D_MODEL", "ATTN_CHANNELS", "NUM_LAYERS", "NUM_HEADS", "FFN_CHANNELS", "DROPOUT", "RELATIVE_TO"},
     "HEAD": {"HIDDEN", "EMBED", "NUM_PROTOTYPES"},
@@ -70,6 +77,7 @@ class TrailPretrainConfig:
     nsample: int = 16
     radius: float = 1.0
     neighbour_pool: int = 65536
+    encoder: str = "mae"
     use_trail: bool = True
     k: int = 7
     lexsort: bool = True
@@ -87,7 +95,7 @@ class TrailPretrainConfig:
         top = _block(cfg, "")
         desc = _block(top.get("DESCRIPTOR"), "DESCRIPTOR")
         out = cls(nsample=int(top.get("NSAMPLE", 16)), radius=float(top.get("RADIUS", 1.0)),
-                  neighbour_pool=int(top.get("NEIGHBOUR_POOL", 65536)),
+                  neighbour_pool=int(top.get("NEIGHBOUR_POOL", 65536)), encoder=str(top.get("ENCODER", "mae")),
                   use_trail=bool(desc.get("ENABLED", True)), k=int(desc.get("K", 7)),
                   lexsort=bool(desc.get("LEXSORT", True)), normalize=str(desc.get("NORMALIZE", "none")),
                   ring_restricted=bool(desc.get("RING_RESTRICTED", False)),
@@ -99,11 +107,16 @@ class TrailPretrainConfig:
         if len(out.resize) != 2 or out.resize[0] != out.nsample:
             raise ConfigError(f"MODEL.TRAIL.DESCRIPTOR.RESIZE: expected [NSAMPLE, width] (one TraIL row per "
                               f"neighbour, NSAMPLE={out.nsample}), got {list(out.resize)}")
+        if out.encoder not in ENCODERS:
+            raise ConfigError(f"MODEL.TRAIL.ENCODER: expected one of {list(ENCODERS)}, got {out.encoder!r}")
         if out.center_row not in ("mean", "first"):
             raise ConfigError(f"MODEL.TRAIL.DESCRIPTOR.CENTER_ROW: expected 'mean' or 'first', got {out.center_row!r}")
         if out.nsample < 2 or out.radius <= 0:
             raise ConfigError(f"MODEL.TRAIL: expected NSAMPLE >= 2 and RADIUS > 0, got {out.nsample}, {out.radius}")
         return out
+
+
+ENCODERS = ("mae", "proposalcontrast")
 
 
 class TrailPretrain(Detector3DTemplate):
@@ -123,6 +136,7 @@ class TrailPretrain(Detector3DTemplate):
         self.uses_bev = self.backbone_2d is not None or self.map_to_bev_module is not None
         channels = self._backbone_channels()
         self._build_trail_modules(channels)
+        self.collapse_monitor = CollapseMonitor()  # warns when the embedding collapses (trail/health.py)
 
     def _backbone_channels(self) -> int:
         """C of `spatial_features_2d` (OpenPCDet's `num_bev_features`) or of `point_features`."""
@@ -139,12 +153,7 @@ class TrailPretrain(Detector3DTemplate):
         in_channels = channels + (cfg.resize[1] if cfg.use_trail else 0)
         d_model = int(cfg.mae.get("D_MODEL") or in_channels)  # default: P* enters the MAE as it is
         self.trail_input = nn.Identity() if in_channels == d_model else nn.Linear(in_channels, d_model)
-        self.trail_mae = TrailMAE(d_model, num_layers=int(cfg.mae.get("NUM_LAYERS", 3)),
-                                  num_heads=int(cfg.mae.get("NUM_HEADS", 4)),
-                                  ffn_channels=cfg.mae.get("FFN_CHANNELS", None),
-                                  dropout=float(cfg.mae.get("DROPOUT", 0.0)),
-                                  relative_to=str(cfg.mae.get("RELATIVE_TO", "input")),
-                                  attn_channels=cfg.mae.get("ATTN_CHANNELS", None))
+        self._build_encoder(d_model)
         self.trail_head = DSHead(d_model, hidden=int(cfg.head.get("HIDDEN", 256)),
                                  embed=int(cfg.head.get("EMBED", 128)),
                                  num_prototypes=int(cfg.head.get("NUM_PROTOTYPES", 128)))
@@ -154,6 +163,18 @@ class TrailPretrain(Detector3DTemplate):
                                  iterations=int(cfg.loss.get("ITERATIONS", 3)),
                                  ics_temperature=cfg.loss.get("ICS_TEMPERATURE", None),
                                  ipd_form=str(cfg.loss.get("IPD_FORM", "code")))
+
+    def _build_encoder(self, d_model: int) -> None:
+        """`trail_mae` (ENCODER mae, the TraIL MAE) or `trail_pc_encoder` (ENCODER proposalcontrast)."""
+        mae = self.trail_cfg.mae
+        if self.trail_cfg.encoder == "proposalcontrast":  # ProposalContrast's vector attention with its position term
+            self.trail_pc_encoder = ProposalContrastEncoder(d_model, attn_channels=mae.get("ATTN_CHANNELS", None))
+            return
+        self.trail_mae = TrailMAE(d_model, num_layers=int(mae.get("NUM_LAYERS", 3)),
+                                  num_heads=int(mae.get("NUM_HEADS", 4)), ffn_channels=mae.get("FFN_CHANNELS", None),
+                                  dropout=float(mae.get("DROPOUT", 0.0)),
+                                  relative_to=str(mae.get("RELATIVE_TO", "input")),
+                                  attn_channels=mae.get("ATTN_CHANNELS", None))
 
     # ------------------------------------------------------------------------------------------ stages
     def run_backbone(self, batch_dict: dict) -> dict:
@@ -203,13 +224,21 @@ class TrailPretrain(Detector3DTemplate):
         centre = trail.mean(dim=2) if cfg.center_row == "mean" else trail[:, :, 0]
         return trail, centre
 
-    def proposal_features(self, batch_dict: dict, group: Dict[str, torch.Tensor],
-                          trail: Optional[Tuple[torch.Tensor, torch.Tensor]]) -> Tuple[torch.Tensor, torch.Tensor]:
-        """P*: x_c (B*N, D), x_n (B*N, K, D) after the input projection."""
+    def backbone_proposal_features(self, batch_dict: dict,
+                                   group: Dict[str, torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Backbone features F at the centres (B, N, C) and at their K neighbours (B, N, K, C)."""
         batch, num, nsample, _ = group["neighbours"].shape
         query = torch.cat([group["centers"][:, :, None], group["neighbours"]], dim=2)  # (B, N, 1 + K, 3)
         feats = self.sample_features(batch_dict, query.reshape(batch, -1, 3)).reshape(batch, num, 1 + nsample, -1)
-        x_c, x_n = feats[:, :, 0], feats[:, :, 1:]
+        return feats[:, :, 0], feats[:, :, 1:]
+
+    def proposal_features(self, batch_dict: dict, group: Dict[str, torch.Tensor],
+                          trail: Optional[Tuple[torch.Tensor, torch.Tensor]],
+                          backbone: Optional[Tuple[torch.Tensor, torch.Tensor]] = None
+                          ) -> Tuple[torch.Tensor, torch.Tensor]:
+        """P*: x_c (B*N, D), x_n (B*N, K, D) after the input projection (`backbone`: F if already sampled)."""
+        batch, num, nsample, _ = group["neighbours"].shape
+        x_c, x_n = backbone if backbone is not None else self.backbone_proposal_features(batch_dict, group)
         if trail is not None:
             rows, centre = trail
             x_c = torch.cat([x_c, centre.to(x_c.dtype)], dim=-1)
@@ -217,9 +246,17 @@ class TrailPretrain(Detector3DTemplate):
         x_c, x_n = self.trail_input(x_c), self.trail_input(x_n)
         return x_c.reshape(batch * num, -1), x_n.reshape(batch * num, nsample, -1)
 
-    def embed(self, x_c: torch.Tensor, x_n: torch.Tensor, valid: torch.Tensor, batch: int):
-        """MAE + D&S head: z, s with rows ordered (scene, view, proposal): (S, 2, N, E), (S, 2, N, P)."""
-        y = self.trail_mae(x_c, x_n, valid.reshape(x_c.shape[0], -1))  # (B*N, D)
+    def embed(self, x_c: torch.Tensor, x_n: torch.Tensor, valid: torch.Tensor, batch: int,
+              rel_pos: Optional[torch.Tensor] = None):
+        """Encoder + D&S head: z, s with rows ordered (scene, view, proposal): (S, 2, N, E), (S, 2, N, P).
+        `rel_pos` (B*N, K, 3) = centre - neighbour, needed by ENCODER proposalcontrast."""
+        mask = valid.reshape(x_c.shape[0], -1)
+        if self.trail_cfg.encoder == "proposalcontrast":
+            if rel_pos is None:
+                raise ValueError("TrailPretrain.embed: ENCODER proposalcontrast needs rel_pos (centre - neighbour)")
+            y = self.trail_pc_encoder(x_c, x_n, rel_pos, mask)  # (B*N, D)
+        else:
+            y = self.trail_mae(x_c, x_n, mask)  # (B*N, D)
         z, s = self.trail_head(y)
         return z.reshape(batch // 2, 2, -1, z.shape[-1]), s.reshape(batch // 2, 2, -1, s.shape[-1])
 
@@ -235,9 +272,16 @@ class TrailPretrain(Detector3DTemplate):
         batch_dict = self.run_backbone(batch_dict)
         group = self.group(batch_dict)
         trail = self.trail_rows(group) if self.trail_cfg.use_trail else None
-        x_c, x_n = self.proposal_features(batch_dict, group, trail)
-        z, s = self.embed(x_c, x_n, group["valid"], group["centers"].shape[0])
+        backbone = self.backbone_proposal_features(batch_dict, group)
+        x_c, x_n = self.proposal_features(batch_dict, group, trail, backbone)
+        rel_pos = (group["centers"][:, :, None] - group["neighbours"]).reshape(x_n.shape[0], x_n.shape[1], 3)
+        z, s = self.embed(x_c, x_n, group["valid"], group["centers"].shape[0], rel_pos)
         loss, tb_dict = self.compute_loss(z, s)
         tb_dict = {k: (v.item() if isinstance(v, torch.Tensor) else v) for k, v in tb_dict.items()}
         tb_dict["trail_valid_neighbours"] = group["valid"].float().sum(-1).mean().item()
+        tb_dict.update(health_scalars(z.reshape(-1, z.shape[-1]), s.reshape(-1, s.shape[-1]),
+                                      backbone[0].reshape(-1, backbone[0].shape[-1]),
+                                      batch_dict.get("trail_center_on_plane", None)))
+        if self.training:
+            self.collapse_monitor.update(tb_dict)
         return {"loss": loss}, tb_dict, {}
