@@ -28,6 +28,7 @@ setup(
         "tqdm>=4.60",
         "matplotlib>=3.5",
         "pillow>=8.0",  # PNG images of the simulator (also a dependency of matplotlib)
+        "protobuf>=3.20",  # Waymo's raw segment files (pcdet_trail/datasets/waymo/raw/protos.py)
     ],
     # numba is an accelerator, not a requirement: without it the CPU ops run their torch paths
     # (same results, slower; see pcdet_trail/ops/_numba.py). scripts/setup_env.sh installs it when it can.

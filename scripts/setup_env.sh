@@ -31,7 +31,7 @@ if ! (cd / && "$PY" - "$REPO" <<'PYEOF') >/dev/null 2>&1
 import importlib.util, pathlib, sys
 spec = importlib.util.find_spec("pcdet_trail")
 ok = spec is not None and pathlib.Path(spec.origin).resolve().parent == pathlib.Path(sys.argv[1], "pcdet_trail").resolve()
-for mod in ("numpy", "easydict", "yaml", "scipy", "sklearn", "tqdm", "matplotlib"):
+for mod in ("numpy", "easydict", "yaml", "scipy", "sklearn", "tqdm", "matplotlib", "google.protobuf"):
     ok = ok and importlib.util.find_spec(mod) is not None
 sys.exit(0 if ok else 1)
 PYEOF

@@ -7,7 +7,7 @@ is proportional to its angular size. Per ray the nearest hit wins (occlusion).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -106,8 +106,11 @@ def cylinder_hit(dirs: np.ndarray, origin: np.ndarray, prim: Primitive) -> Tuple
 
 
 def azimuth_columns(prims: Sequence[Primitive], origin: np.ndarray, az0: float, daz: float,
-                    num_az: int, max_range: float) -> np.ndarray:
-    """Azimuth column indices whose rays may reach any of the primitives (empty when out of range)."""
+                    num_az: int, max_range: float, turn: Optional[int] = None) -> np.ndarray:
+    """Azimuth column indices whose rays may reach any of the primitives (empty when out of range).
+
+    `turn`: columns in a full revolution when the `num_az` columns are only a window of it (default: the same)."""
+    turn = turn or num_az
     centers = np.array([p.center[:2] for p in prims]) - origin[:2]  # (P, 2)
     radii = np.array([np.hypot(p.size[0], p.size[1]) / 2 if p.kind == "box" else p.size[0] for p in prims])
     centre = centers.mean(axis=0)
@@ -120,9 +123,10 @@ def azimuth_columns(prims: Sequence[Primitive], origin: np.ndarray, az0: float, 
     alpha, beta = np.arctan2(centre[1], centre[0]), np.arcsin(reach / dist)
     first = int(np.floor((alpha - beta - az0) / daz)) - 1
     last = int(np.ceil((alpha + beta - az0) / daz)) + 1
-    if last - first + 1 >= num_az:
+    if last - first + 1 >= turn:
         return np.arange(num_az)
-    return np.arange(first, last + 1) % num_az
+    columns = np.arange(first, last + 1) % turn
+    return columns[columns < num_az]
 
 
 def _entity_hit(dirs: np.ndarray, origin: np.ndarray, prims: Sequence[Primitive]):
@@ -139,10 +143,11 @@ def _entity_hit(dirs: np.ndarray, origin: np.ndarray, prims: Sequence[Primitive]
 
 
 def cast(dirs: np.ndarray, az0: float, daz: float, origin: np.ndarray, ground: Tuple[np.ndarray, float, float],
-         entities: List[List[Primitive]], max_range: float) -> Hits:
+         entities: List[List[Primitive]], max_range: float, turn: Optional[int] = None) -> Hits:
     """Cast the (B, A) ray grid (column j at azimuth az0 + j * daz) from `origin`.
 
-    ground: (normal (3,), offset, reflectivity); entities: each a list of primitives.
+    ground: (normal (3,), offset, reflectivity); entities: each a list of primitives; `turn`: columns per
+    revolution when the grid is a window of one (see azimuth_columns).
     """
     normal, offset, ground_refl = ground
     t, cos = ground_hit(dirs, origin, normal, offset)
@@ -150,7 +155,7 @@ def cast(dirs: np.ndarray, az0: float, daz: float, origin: np.ndarray, ground: T
     entity = np.where(np.isfinite(t), GROUND_ENTITY, NO_HIT).astype(np.int32)
     potential = np.zeros(len(entities), dtype=np.int64)
     for index, prims in enumerate(entities):
-        cols = azimuth_columns(prims, origin, az0, daz, dirs.shape[1], max_range)
+        cols = azimuth_columns(prims, origin, az0, daz, dirs.shape[1], max_range, turn)
         if cols.size == 0:
             continue
         e_t, e_cos, e_refl = _entity_hit(dirs[:, cols], origin, prims)

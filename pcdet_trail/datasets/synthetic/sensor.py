@@ -7,7 +7,7 @@ reflectivity times a Lambertian incidence term; elongation grows at grazing inci
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Tuple
+from typing import List, Optional, Tuple
 
 import numpy as np
 
@@ -50,6 +50,8 @@ class Scan:
     entity: np.ndarray  # (N,) entity index of each point, raycast.GROUND_ENTITY for the road
     potential: np.ndarray  # (E,) rays that would hit each entity without occluders
     visible: np.ndarray  # (E,) rays whose first hit is each entity (before dropout)
+    ranges: Optional[np.ndarray] = None  # (N,) measured range along each ray
+    mask: Optional[np.ndarray] = None  # (B, A) rays that gave the points, which are in row-major order
 
 
 def scan(model: LidarModel, origin: np.ndarray, ground: Tuple[np.ndarray, float, float],
@@ -61,18 +63,28 @@ def scan(model: LidarModel, origin: np.ndarray, ground: Tuple[np.ndarray, float,
     azimuths = az0 + daz * np.arange(model.num_azimuth)
     dirs = raycast.ray_directions(elevations, azimuths)  # (B, A, 3)
     hits = raycast.cast(dirs, az0, daz, origin, ground, entities, model.max_range)
+    return measure(model, dirs, hits, origin, rng)
+
+
+def measure(model: LidarModel, dirs: np.ndarray, hits: raycast.Hits, origin: np.ndarray,
+            rng: np.random.Generator) -> Scan:
+    """The returns of cast rays (B, A, 3): range window, dropout, range noise, intensity, elongation.
+    `origin` is (3,) or one per ray (B, A, 3)."""
     valid = (hits.t >= model.min_range) & (hits.t <= model.max_range)
-    visible = np.bincount(hits.entity[valid & (hits.entity >= 0)], minlength=len(entities))
+    visible = np.bincount(hits.entity[valid & (hits.entity >= 0)], minlength=len(hits.potential))
     t, cos = hits.t[valid], hits.cos_incidence[valid]
     refl, entity, ray = hits.reflectivity[valid], hits.entity[valid], dirs[valid]
+    origins = np.broadcast_to(origin, dirs.shape)[valid]
     signal = refl * (0.2 + 0.8 * cos)
     p_drop = model.dropout + 0.25 * (t / model.max_range) ** 2 * (1.0 - np.clip(signal * 2.0, 0.0, 1.0))
     keep = rng.random(t.shape[0]) >= p_drop
-    t, ray, signal, cos, entity = t[keep], ray[keep], signal[keep], cos[keep], entity[keep]
+    t, ray, signal, cos, entity, origins = t[keep], ray[keep], signal[keep], cos[keep], entity[keep], origins[keep]
     noise = np.clip(rng.normal(0.0, model.range_noise_std, size=t.shape), -3 * model.range_noise_std,
                     3 * model.range_noise_std)  # bounded: a return is never more than 3 sigma off its surface
     t_noisy = t + noise
     intensity = np.clip(signal * (1.0 + rng.normal(0.0, model.intensity_noise_std, size=t.shape)), 0.0, 1.0)
     elongation = np.clip(0.05 + 0.6 * (1.0 - cos) + rng.normal(0.0, 0.02, size=t.shape), 0.0, 1.5)
-    return Scan(points=ray * t_noisy[:, None] + origin, intensity=intensity, elongation=elongation,
-                entity=entity, potential=hits.potential, visible=visible)
+    mask = np.zeros(valid.shape, dtype=bool)
+    mask[valid] = keep
+    return Scan(points=ray * t_noisy[:, None] + origins, intensity=intensity, elongation=elongation,
+                entity=entity, potential=hits.potential, visible=visible, ranges=t_noisy, mask=mask)

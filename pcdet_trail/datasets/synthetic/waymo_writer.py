@@ -109,6 +109,13 @@ def write_dataset(out: Path, num_frames: int, seed: int, frames_per_sequence: in
         num_objects += write_sequence(out, names[-1], frames, np.random.default_rng([seed, 2, s]), lidar,
                                       car_density)
         log("waymo: sequence %d/%d (%d frames)" % (s + 1, num_sequences, frames))
+    write_split_lists(out, names, num_frames, log)
+    log("waymo: %d frames in %d sequences (%d labels) in %s" % (num_frames, num_sequences, num_objects, out))
+
+
+def write_split_lists(out: Path, names: List[str], num_frames: int, log=print) -> None:
+    """ImageSets/{train,val}.txt: the last quarter of the sequences (at least one of two or more) is val."""
+    num_sequences = len(names)
     num_val = math.ceil(num_sequences / 4) if num_sequences >= 2 else 0
     if num_val == 0:
         log("waymo: warning: one sequence only, so ImageSets/val.txt is empty (evaluation needs a val split: "
@@ -117,4 +124,3 @@ def write_dataset(out: Path, num_frames: int, seed: int, frames_per_sequence: in
     for split, seq_names in splits.items():
         text = "".join("%s.tfrecord\n" % name for name in seq_names)
         common_utils.atomic_write_bytes(out / "ImageSets" / ("%s.txt" % split), text.encode())
-    log("waymo: %d frames in %d sequences (%d labels) in %s" % (num_frames, num_sequences, num_objects, out))

@@ -1,20 +1,23 @@
 """Waymo Open Dataset from OpenPCDet's processed layout (`pcdet/datasets/waymo/waymo_dataset.py`; see waymo_utils
 for the layout).
 
-Create the combined infos and the GT database (from real processed data or the simulator's output)::
+Create the combined infos and the GT database (from real data or the simulator's output)::
 
     python -m pcdet_trail.datasets.waymo.waymo_dataset create_waymo_infos cfgs/dataset_configs/waymo_dataset.yaml \
-        [--data_path DIR] [--processed_data_tag waymo_processed_data_v0_5_0]
+        [--data_path DIR] [--processed_data_tag waymo_processed_data_v0_5_0] [--workers N] [--update_info_only]
 
-(OpenPCDet's `--func create_waymo_infos --cfg_file ...` spelling also works.) Writes
-`<tag>_infos_{train,val}.pkl`, `<tag>_gt_database_train_sampled_1/`, `<tag>_waymo_dbinfos_train_sampled_1.pkl`
-and `<tag>_gt_database_train_sampled_1_global.npy`. See `label_ratio.py` for LABEL_RATIO / UNLABELED.
+(OpenPCDet's `--func create_waymo_infos --cfg_file ...` spelling also works.) Segments of ImageSets/{train,val}.txt
+found as `raw_data/<segment>.tfrecord` without a finished `<tag>/<segment>/<segment>.pkl` are converted first
+(`raw/convert.py`, needs `protobuf`; `--workers` segments at a time). Writes `<tag>_infos_{train,val}.pkl`,
+`<tag>_gt_database_train_sampled_1/`, `<tag>_waymo_dbinfos_train_sampled_1.pkl` and
+`<tag>_gt_database_train_sampled_1_global.npy`. See `label_ratio.py` for LABEL_RATIO / UNLABELED.
 """
 from __future__ import annotations
 
 import argparse
 import copy
 import io
+import os
 from pathlib import Path
 from typing import List, Optional, Union
 
@@ -228,9 +231,32 @@ class WaymoDataset(DatasetTemplate):
         return all_db_infos
 
 
+def convert_raw_segments(data_path: Path, save_path: Path, raw_data_tag: str = "raw_data", workers: int = 1,
+                         update_info_only: bool = False, logger=None, progress: bool = True) -> int:
+    """Convert the ImageSets/{train,val}.txt segments under `<data_path>/<raw_data_tag>` that `save_path` (the
+    processed folder) lacks; returns how many. Nothing to do without that folder."""
+    raw_data_path = data_path / raw_data_tag
+    if not raw_data_path.is_dir():
+        return 0
+    try:
+        from .raw import convert
+    except ImportError as err:
+        raise DatasetError(f"converting {raw_data_path} needs the protobuf package ({err}): pip install protobuf") \
+            from None
+    names = [name for split in ("train", "val")
+             for name in waymo_utils.read_split_file(data_path / "ImageSets" / (split + ".txt"))]
+    return convert.convert_raw_data(raw_data_path, save_path, names, workers=workers,
+                                    update_info_only=update_info_only, logger=logger, progress=progress)
+
+
 def create_waymo_infos(dataset_cfg, class_names: List[str], data_path: Path, save_path: Path,
-                       processed_data_tag: str = "waymo_processed_data_v0_5_0", logger=None) -> None:
-    """Combined `<tag>_infos_{train,val}.pkl` from the per-sequence pkls, then the train GT database."""
+                       processed_data_tag: str = "waymo_processed_data_v0_5_0", logger=None,
+                       raw_data_tag: str = "raw_data", workers: int = 1, update_info_only: bool = False,
+                       progress: bool = True) -> None:
+    """Raw segments converted (when there are any), then the combined `<tag>_infos_{train,val}.pkl` from the
+    per-sequence pkls, then the train GT database (not with `update_info_only`, as OpenPCDet)."""
+    convert_raw_segments(data_path, save_path / processed_data_tag, raw_data_tag, workers, update_info_only, logger,
+                         progress)
     dataset_cfg = copy.deepcopy(dataset_cfg)
     dataset_cfg.PROCESSED_DATA_TAG = processed_data_tag
     dataset = WaymoDataset(dataset_cfg=dataset_cfg, class_names=class_names, root_path=data_path, training=False,
@@ -241,6 +267,8 @@ def create_waymo_infos(dataset_cfg, class_names: List[str], data_path: Path, sav
         filename = save_path / ("%s_infos_%s.pkl" % (processed_data_tag, split))
         common_utils.atomic_pickle_dump(dataset.infos, filename)
         dataset.logger.info("Waymo info %s file is saved to %s (%d frames)" % (split, filename, len(dataset.infos)))
+    if update_info_only:
+        return
     dataset.logger.info("---------------Start create groundtruth database for data augmentation---------------")
     dataset.set_split("train")
     dataset.create_groundtruth_database(
@@ -258,7 +286,13 @@ def main(argv: Optional[List[str]] = None) -> None:
     parser.add_argument("--cfg_file", dest="cfg_opt", default=None)
     parser.add_argument("--data_path", default=None, help="Waymo root (default: the cfg's DATA_PATH)")
     parser.add_argument("--processed_data_tag", default="waymo_processed_data_v0_5_0")
+    parser.add_argument("--workers", type=int, default=min(16, os.cpu_count() or 1),
+                        help="raw segments converted in parallel (OpenPCDet's num_workers)")
+    parser.add_argument("--update_info_only", action="store_true",
+                        help="rewrite the per-segment pkls from raw_data/ (labels), keep the .npy frames")
     args = parser.parse_args(argv)
+    if args.workers < 1:
+        parser.error("--workers must be >= 1")
     func, cfg_file = args.func_opt or args.func or "create_waymo_infos", args.cfg_opt or args.cfg_file
     if cfg_file is None:
         parser.error("a dataset cfg is required, e.g. cfgs/dataset_configs/waymo_dataset.yaml")
@@ -268,7 +302,8 @@ def main(argv: Optional[List[str]] = None) -> None:
         logger = common_utils.create_logger()
         if func == "create_waymo_infos":
             create_waymo_infos(dataset_cfg, ["Vehicle", "Pedestrian", "Cyclist"], data_path, data_path,
-                               processed_data_tag=args.processed_data_tag, logger=logger)
+                               processed_data_tag=args.processed_data_tag, logger=logger, workers=args.workers,
+                               update_info_only=args.update_info_only)
         else:
             dataset_cfg.PROCESSED_DATA_TAG = args.processed_data_tag
             dataset = WaymoDataset(dataset_cfg, ["Vehicle", "Pedestrian", "Cyclist"], training=False,
