@@ -306,7 +306,8 @@ class Quickstart:
                 vis / f"view3d_{frame_id}_{tag}.html", sample.get("points"),
                 gt_boxes=None if gt is None else gt[:, :7], gt_labels=None if gt is None else gt[:, 7].astype(int),
                 pred_boxes=boxes, pred_labels=labels, pred_scores=scores[keep], class_names=names,
-                title=f"{model}, frame {frame_id}: predictions with score >= {self.args.score_thresh:g}"))
+                title=f"{model}, frame {frame_id}: predictions with score >= {self.args.score_thresh:g}",
+                score_thresh=self.args.score_thresh))  # the slider starts where the title says
         return paths
 
     def _val_dataset(self):

@@ -103,6 +103,8 @@ def test_quickstart_tiny_end_to_end(tmp_path):
     assert all(p.read_bytes()[:8] == PNG_MAGIC for p in (out / "vis").glob("*.png"))
     pages = sorted(p.name for p in (out / "vis").glob("view3d_*.html"))
     assert len(pages) == 2 and pages[0].endswith("_scratch.html") and pages[1].endswith("_trail.html")
+    page = (out / "vis" / pages[0]).read_text()
+    assert '"scoreThresh":0.3' in page and "score &gt;= 0.3" in page  # the slider starts where the title says
 
     # resumed: every finished stage is skipped, the report is made again
     resumed = subprocess.run(["bash", str(REPO / "scripts" / "quickstart.sh")], cwd=tmp_path,
