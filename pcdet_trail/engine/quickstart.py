@@ -14,7 +14,10 @@ end to end on the built-in simulator, in minutes on a CPU.
 
 Every step is the command line a user would type (printed before it runs). Before each stage a line shows the
 stage, the time spent and an estimate of the time left: per-stage costs (iterations x seconds per iteration on
-2 idle cores) rescaled by how fast the finished stages actually ran on this machine.
+2 idle cores) rescaled by how fast the finished stages actually ran on this machine. The stages run with
+`PCDET_TRAIL_CONSOLE_LEVEL=WARNING` (unless set): the console shows their progress bars, warnings and errors, each
+run's `log_train_*.txt` keeps everything (cfg dump, per-iteration and checkpoint lines); a failed run's log tail
+is printed.
 
     python -m pcdet_trail.engine.quickstart --data data/quickstart_kitti --out output/quickstart
 """
@@ -23,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import shlex
 import subprocess
 import sys
@@ -34,8 +38,10 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from pcdet_trail.config import ROOT_DIR as REPO
+from pcdet_trail.utils.common_utils import CONSOLE_LEVEL_ENV
 from pcdet_trail.utils.errors import PcdetTrailError
 from pcdet_trail.utils.pickle_io import load_pickle
+
 FINETUNE_CFG = "cfgs/kitti_models/second_tiny.yaml"
 PRETRAIN_CFG = "cfgs/trail_models/second_tiny_kitti.yaml"
 CLASSES = ("Car", "Pedestrian", "Cyclist")
@@ -47,6 +53,8 @@ SEC_PER_ITER = {"pretrain": 1.0, "finetune": 1.0}
 SEC_PER_EVAL_FRAME = 0.6
 SEC_PER_START = 8.0  # python start-up, imports, model build
 PRIOR_S = 120.0  # weight of the static estimates when rescaling them by the measured speed
+CHILD_CONSOLE_LEVEL = "WARNING"  # the stages' consoles; cfg dumps, per-iteration and checkpoint lines: log files
+LOG_TAIL_LINES = 20  # printed from a failed run's log file: what it did before the error
 
 
 class QuickstartError(PcdetTrailError):
@@ -62,12 +70,36 @@ class Stage:
     done: Callable[[], bool] = field(default=lambda: False)
 
 
-def _run(cmd: List[str], what: str) -> None:
-    print("$ " + " ".join(shlex.quote(str(c)) for c in cmd), flush=True)
-    proc = subprocess.run([str(c) for c in cmd], cwd=str(REPO))
+def child_env() -> Dict[str, str]:
+    """The stages' environment: their consoles show warnings and errors only (the tqdm bars stay), their log
+    files keep everything; a PCDET_TRAIL_CONSOLE_LEVEL the user set wins."""
+    return {**os.environ, CONSOLE_LEVEL_ENV: os.environ.get(CONSOLE_LEVEL_ENV) or CHILD_CONSOLE_LEVEL}
+
+
+def _newest_log(log_dir: Optional[Path], since: float) -> Optional[Path]:
+    """The newest `log_train_*.txt` in `log_dir` written since `since` (not an earlier run's log)."""
+    logs = [p for p in log_dir.glob("log_train_*.txt") if p.stat().st_mtime >= since] if log_dir else []
+    return max(logs, key=lambda p: p.stat().st_mtime, default=None)
+
+
+def _print_log_tail(log: Path, lines: int = LOG_TAIL_LINES) -> None:
+    tail = log.read_text(errors="replace").splitlines()[-lines:]
+    print(f"---- what the run did last: the last {len(tail)} lines of {log} (its error, if it printed one, is "
+          f"above)", *tail, "----", sep="\n", file=sys.stderr, flush=True)
+
+
+def _run(cmd: List[str], what: str, log_dir: Optional[Path] = None) -> None:
+    """Run one stage's command; on a failure print the tail of its log file (its console showed warnings only)."""
+    command = " ".join(shlex.quote(str(c)) for c in cmd)
+    print("$ " + command, flush=True)
+    start = time.time() - 1.0  # file-system timestamps may be coarser than time.time()
+    proc = subprocess.run([str(c) for c in cmd], cwd=str(REPO), env=child_env())
     if proc.returncode != 0:
-        raise QuickstartError(f"{what} failed (exit status {proc.returncode}); command: "
-                              + " ".join(shlex.quote(str(c)) for c in cmd))
+        log = _newest_log(log_dir, start)
+        if log is not None:
+            _print_log_tail(log)
+        raise QuickstartError(f"{what} failed (exit status {proc.returncode})"
+                              + (f"; full log {log}" if log is not None else "") + f"; command: {command}")
 
 
 def _fmt(seconds: float) -> str:
@@ -227,7 +259,7 @@ class Quickstart:
             raise QuickstartError(f"pre-training cfg {cfg_file} not found: TraIL-Det pre-training (TrailPretrain, "
                                   f"cfgs/trail_models/) is not in this checkout; nothing to fine-tune from")
         _run(self._train_cmd(cfg_file, self.pre_dir, self.args.pretrain_epochs, ["DATA_CONFIG.UNLABELED", "True"]),
-             "TraIL-Det pre-training")
+             "TraIL-Det pre-training", self.pre_dir)
 
     def finetune(self, which: str) -> None:
         a = self.args
@@ -239,7 +271,7 @@ class Quickstart:
             extra = ["--pretrained_model", ckpt]
         _run(self._train_cmd(FINETUNE_CFG, self.runs[which], a.finetune_epochs,
                              ["DATA_CONFIG.LABEL_RATIO", a.label_ratio, "DATA_CONFIG.LABEL_RATIO_SEED", a.seed], extra),
-             f"fine-tuning ({which})")
+             f"fine-tuning ({which})", self.runs[which])
 
     # -- report
     def report(self) -> None:

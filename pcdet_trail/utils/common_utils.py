@@ -12,6 +12,8 @@ from typing import Any, Iterable, Tuple, Union
 import numpy as np
 import torch
 
+from pcdet_trail.utils.errors import UsageError
+
 ArrayLike = Union[np.ndarray, torch.Tensor]
 
 
@@ -89,23 +91,44 @@ class _CurrentStderrHandler(logging.StreamHandler):
         pass
 
 
+CONSOLE_LEVEL_ENV = "PCDET_TRAIL_CONSOLE_LEVEL"
+
+
+def console_level(default: int = logging.INFO) -> int:
+    """The console handler's level: env PCDET_TRAIL_CONSOLE_LEVEL (a name such as WARNING, or a number) when set,
+    else `default`. Lets a driver (the quickstart) keep its children's consoles short while their log files
+    keep everything."""
+    value = os.environ.get(CONSOLE_LEVEL_ENV, "").strip()
+    if not value:
+        return default
+    if value.isdigit():
+        return int(value)
+    level = logging.getLevelName(value.upper())
+    if not isinstance(level, int):
+        raise UsageError(f"{CONSOLE_LEVEL_ENV}={value}: expected DEBUG, INFO, WARNING, ERROR, CRITICAL or a number")
+    return level
+
+
 def create_logger(log_file: Union[str, Path, None] = None, rank: int = 0,
                   log_level: int = logging.INFO) -> logging.Logger:
-    """The project logger: console on rank 0 and an optional log file, no duplicate handlers."""
+    """The project logger: console on rank 0 and an optional log file, no duplicate handlers.
+
+    Env PCDET_TRAIL_CONSOLE_LEVEL raises the console's threshold only; the log file keeps `log_level`."""
+    level = log_level if rank == 0 else logging.ERROR
     logger = logging.getLogger("pcdet_trail")
-    logger.setLevel(log_level if rank == 0 else logging.ERROR)
+    logger.setLevel(level)
     logger.propagate = False
     for handler in list(logger.handlers):
         logger.removeHandler(handler)
         handler.close()
     formatter = logging.Formatter("%(asctime)s  %(levelname)5s  %(message)s")
     console = _CurrentStderrHandler()
-    console.setLevel(log_level if rank == 0 else logging.ERROR)
+    console.setLevel(max(level, console_level(level)))
     console.setFormatter(formatter)
     logger.addHandler(console)
     if log_file is not None:
         file_handler = logging.FileHandler(filename=str(log_file))
-        file_handler.setLevel(log_level if rank == 0 else logging.ERROR)
+        file_handler.setLevel(level)
         file_handler.setFormatter(formatter)
         logger.addHandler(file_handler)
     return logger

@@ -6,11 +6,15 @@ import json
 import os
 import re
 import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
 
-from pcdet_trail.engine.quickstart import PRIOR_S, Progress, Stage, _fmt, ap_table, format_table1, moderate_mean
+from pcdet_trail.engine.quickstart import (PRIOR_S, Progress, QuickstartError, Stage, _fmt, _run, ap_table, child_env,
+                                          format_table1, moderate_mean)
+from pcdet_trail.utils.common_utils import CONSOLE_LEVEL_ENV
 
 REPO = Path(__file__).resolve().parents[2]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -56,6 +60,12 @@ def test_time_left_rescales_the_estimates_by_the_measured_speed(capsys):
     assert 2.3 < (2525.0 + PRIOR_S) / (1010.0 + PRIOR_S) < 2.5
 
 
+# what the stages' consoles leave to their log files (a cfg dump line, an argument line, the per-iteration and
+# per-checkpoint lines)
+QUIET_IN_CONSOLE = ("cfg.DATA_CONFIG.POINT_CLOUD_RANGE:", "cfg_file         cfgs/", "Save checkpoint of epoch",
+                    "acc_iter=", "Start training")
+
+
 def _numbers(row: str):
     return [None if c.strip() == "n/a" else float(c) for c in row.strip().strip("|").split("|")[1:]]
 
@@ -65,6 +75,7 @@ def test_quickstart_tiny_end_to_end(tmp_path):
     env = dict(os.environ, QUICKSTART_FRAMES="4", QUICKSTART_PRETRAIN_EPOCHS="1", QUICKSTART_FINETUNE_EPOCHS="1",
                QUICKSTART_VIS_FRAMES="1", QUICKSTART_SKIP_SETUP="1", QUICKSTART_DATA=str(tmp_path / "data"),
                QUICKSTART_OUT=str(tmp_path / "out"), QUICKSTART_WORKERS="0", OMP_NUM_THREADS="2")
+    env.pop(CONSOLE_LEVEL_ENV, None)  # the quickstart's own default (WARNING for its stages)
     proc = subprocess.run(["bash", str(REPO / "scripts" / "quickstart.sh")], cwd=tmp_path, env=env,
                           capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, (proc.stdout[-3000:], proc.stderr[-3000:])
@@ -74,14 +85,21 @@ def test_quickstart_tiny_end_to_end(tmp_path):
     assert "pre-training SECOND's backbone with TraIL-Det" in stage_lines[1][1]
     assert "train:" in proc.stderr and "eval:" in proc.stderr  # the training / evaluation progress bars
     assert "DATA_CONFIG.UNLABELED True" in proc.stdout and "--pretrained_model" in proc.stdout  # commands shown
+    console = proc.stdout + proc.stderr
+    for noise in QUIET_IN_CONSOLE:  # cfg dump, arguments, checkpoint and per-iteration lines: log files only
+        assert noise not in console, noise
+    assert len(console.splitlines()) < 120  # ~50 lines (stages, commands, bars, table, files); ~1060 at INFO
 
     # pre-training wrote a checkpoint; the TraIL-Det fine-tuning loaded its backbone (not the head)
     assert (out / "pretrain" / "ckpt" / "checkpoint_epoch_1.pth").is_file()
     trail_log = next((out / "finetune_trail").glob("log_train_*.txt")).read_text()
     loaded, total = map(int, re.search(r"==> Done \(loaded (\d+)/(\d+)\)", trail_log).groups())
     assert 0 < loaded < total
+    assert "Not updated weight" in trail_log and "Not updated weight" not in console  # the head's weights
     scratch_log = next((out / "finetune_scratch").glob("log_train_*.txt")).read_text()
     assert "pretrained_model None" in scratch_log
+    for noise in QUIET_IN_CONSOLE:
+        assert noise in scratch_log, noise
 
     # the table: printed, saved, and equal to the evaluator's numbers
     lines = proc.stdout.splitlines()
@@ -127,3 +145,30 @@ def test_missing_inputs_and_foreign_data_folder_are_clear_errors(tmp_path):
     with pytest.raises(QuickstartError, match="not a quickstart data set .* refusing to overwrite"):
         qs.simulate()
     assert (tmp_path / "d" / "mine.txt").is_file()
+
+
+FAILING_RUN = """import os, sys
+from pathlib import Path
+Path(sys.argv[1], "log_train_new.txt").write_text("line 1\\nlast line before the error\\n")
+print("console level " + os.environ["PCDET_TRAIL_CONSOLE_LEVEL"] + "; train.py: error: no data", file=sys.stderr)
+sys.exit(1)
+"""
+
+
+def test_a_failed_stage_prints_its_log_tail_and_names_the_log(tmp_path, capfd, monkeypatch):
+    monkeypatch.delenv(CONSOLE_LEVEL_ENV, raising=False)
+    old = tmp_path / "log_train_old.txt"  # an earlier run's log: not the one to show
+    old.write_text("an earlier run\n")
+    os.utime(old, (time.time() - 3600, time.time() - 3600))
+    with pytest.raises(QuickstartError, match=r"fine-tuning \(scratch\) failed \(exit status 1\); full log .*new"):
+        _run([sys.executable, "-c", FAILING_RUN, tmp_path], "fine-tuning (scratch)", tmp_path)
+    out, err = capfd.readouterr()
+    assert out.startswith("$ ") and "console level WARNING; train.py: error: no data" in err
+    assert "log_train_new.txt" in err and "last line before the error" in err and "an earlier run" not in err
+
+
+def test_the_stages_console_level_defaults_to_warning_and_the_user_wins(monkeypatch):
+    monkeypatch.delenv(CONSOLE_LEVEL_ENV, raising=False)
+    assert child_env()[CONSOLE_LEVEL_ENV] == "WARNING"
+    monkeypatch.setenv(CONSOLE_LEVEL_ENV, "INFO")
+    assert child_env()[CONSOLE_LEVEL_ENV] == "INFO"
