@@ -24,6 +24,11 @@ Seeds: fine-tuning seed s seeds python / numpy / torch before `scripts/train.py`
 augmentation) and picks the labelled subset (`LABEL_RATIO_SEED s`); each pre-training variant is run once
 (seed 0), so the spread covers fine-tuning only.
 
+Pre-training set and views: `--pretrain_data waymo` (default; Waymo -> KITTI, aligned by `--align shift`:
+DATA_CONFIG.SHIFT_COOR [0, 0, -1.73] puts Waymo's road where KITTI's is) or `kitti` (in-domain: unlabelled
+KITTI-format frames of another simulator seed); `--views paper` (default: flips, [-pi, pi], [0.5, 1.5] per view) or
+`translate` (a shift per view only, no flip / rotation / scaling). Each combination needs its own `--out`.
+
 Fine-tuning LR of a pre-trained backbone: `--backbone_lr_scale F` fine-tunes the pre-trained variants with
 `OPTIMIZATION.LR_SCALE` F on every module the pre-training checkpoint holds (SECOND: backbone_3d, backbone_2d), the
 head at the cfg's LR, into their own folders (`finetune_<variant>_lrs<F>_r<R>_s<S>`); scratch runs are shared
@@ -94,6 +99,15 @@ PRETRAIN_SEC_PER_ITER = {"second": 2.4, "pointrcnn": 0.6}
 CORES = os.cpu_count() or 1
 # throughput of 2 single-threaded jobs over one 2-thread job (the numba sparse kernels are serial)
 PARALLEL_SPEEDUP = 1.5
+# --views: per-view augmentation of the pre-training (DATA_CONFIG.TRAIL_VIEWS.VIEW_AUG keys over the cfg's).
+# `paper`: the paper's flips, [-pi, pi] rotation and [0.5, 1.5] scaling, as the TrailPretrain cfgs ship them;
+# `translate`: a shift per view only, which leaves every object's heading and size as it was (the features are
+# asked to agree across views, so whatever differs between the views is what they learn to ignore)
+VIEWS = {"paper": {},
+         "translate": {"FLIP_X": False, "FLIP_Y": False, "ROT_RANGE": [0.0, 0.0], "SCALE_RANGE": [1.0, 1.0],
+                       "TRANSLATE_STD": [2.0, 2.0, 0.2]}}
+KITTI_SENSOR_HEIGHT = 1.73  # KITTI's Velodyne above the road (m); Waymo's vehicle frame has the road at z = 0
+UNLABELED_KITTI_SEED = 7  # --pretrain_data kitti: another simulator seed than the fine-tuning set (0)
 MAIN_VARIANTS = ("scratch", "proposalcontrast", "trail")
 ABLATION_VARIANTS = ("trail_k5", "trail", "trail_k10", "trail_single_head", "trail_r_trail")
 PAIRS = (("trail", "scratch"), ("proposalcontrast", "scratch"), ("trail", "proposalcontrast"))  # paired differences
@@ -188,6 +202,8 @@ class Benchmark:
             self.sizes.pretrain_epochs = args.pretrain_epochs
         self.out = Path(args.out).resolve()
         self.waymo = self.out / "data" / "sim_waymo"
+        self.kitti_unlabeled = self.out / "data" / "sim_kitti_unlabeled"  # --pretrain_data kitti (in-domain)
+        self.pretrain_root = self.waymo if args.pretrain_data == "waymo" else self.kitti_unlabeled
         self.kitti = self.out / "data" / "sim_kitti"
         self.py = sys.executable
         # parallel jobs split the cores between them (each child's OMP_NUM_THREADS); one job: train.py's default
@@ -229,66 +245,86 @@ class Benchmark:
     # -- data
     def simulate(self) -> None:
         s = self.sizes
-        for root, fmt, frames, seed, extra in (
-                (self.waymo, "waymo", s.waymo_frames, 100, ["--frames_per_sequence", s.frames_per_sequence]),
-                (self.kitti, "kitti", s.kitti_frames, 0, [])):
+        pretrain_set = ((self.waymo, "waymo", s.waymo_frames, 100, ["--frames_per_sequence", s.frames_per_sequence])
+                        if self.args.pretrain_data == "waymo" else
+                        (self.kitti_unlabeled, "kitti", s.waymo_frames, UNLABELED_KITTI_SEED, []))
+        for root, fmt, frames, seed, extra in (pretrain_set, (self.kitti, "kitti", s.kitti_frames, 0, [])):
             stamp = f"{fmt} frames={frames} seed={seed} {extra}"
             if (root / ".stamp").is_file() and (root / ".stamp").read_text() == stamp:
                 continue
+            infos = [] if root == self.kitti_unlabeled else ["--create_infos"]  # UNLABELED KITTI reads no infos
             _run([self.py, "-m", "pcdet_trail.datasets.synthetic", "--out", root, "--format", fmt, "--frames", frames,
-                  "--seed", seed, "--create_infos", *extra], self.out / "logs" / f"simulate_{fmt}.log")
+                  "--seed", seed, *infos, *extra], self.out / "logs" / f"simulate_{root.name}.log")
             _atomic_write(root / ".stamp", stamp)
 
-    def waymo_pretrain_data_cfg(self, detector: str) -> Dict:
-        """DATA_CONFIG of a TrailPretrain cfg of the detector's backbone reading the Waymo-format set: the KITTI
-        pre-training cfg with OpenPCDet's waymo_dataset.yaml as its base, KITTI's 4 point features (x, y, z,
-        intensity: the first conv of the backbone keeps its shape), its processors and TRAIL_VIEWS, and a z
-        range shifted to Waymo's vehicle frame (road at z = 0 instead of -1.73 m: +1.7 m, same grid).
-        `--pretrain_voxels finetune` (the default) then takes the fine-tuning cfg's voxel size, points per voxel,
-        voxel cap and sampled point count, so the backbone's filters learn at the scale they are fine-tuned at
-        (as in the paper, where pre-training and fine-tuning share the detector's cfg); `cfg` keeps the
-        pre-training cfg's own (second_tiny_kitti.yaml: 0.2 m x/y voxels, half the fine-tuning resolution)."""
+    def pretrain_data_cfg(self, detector: str) -> Dict:
+        """DATA_CONFIG of a TrailPretrain cfg of the detector's backbone reading the unlabelled set of
+        `--pretrain_data`: the Waymo-format one (`waymo`, the default: OpenPCDet's waymo_dataset.yaml as its base and
+        KITTI's 4 point features x, y, z, intensity, so the first conv of the backbone keeps its shape) or unlabelled
+        KITTI-format frames (`kitti`, in-domain: kitti_dataset.yaml, another simulator seed than the fine-tuning
+        set). Waymo's road lies at z = 0, KITTI's 1.73 m below the sensor: `--align shift` (the default) moves the
+        Waymo points by DATA_CONFIG.SHIFT_COOR [0, 0, -1.73] so that the backbone sees the road where fine-tuning
+        shows it; `--align range` shifts the z range by +1.7 m instead (the input z then differs by 1.7 m between
+        pre-training and fine-tuning; the earlier benchmark rows were made so). `--views` picks the per-view
+        augmentation (`views_override`). `--pretrain_voxels finetune` (the default) takes the fine-tuning cfg's
+        voxel size, points per voxel, voxel cap and sampled point count, so the backbone's filters learn at the
+        scale they are fine-tuned at; `cfg` keeps the pre-training cfg's own (second_tiny_kitti.yaml: 0.2 m x/y
+        voxels)."""
         from pcdet_trail.config import cfg_from_yaml_file
         from easydict import EasyDict
 
         base = cfg_from_yaml_file(DETECTORS[detector][1], EasyDict())
         pc_range = list(base.DATA_CONFIG.POINT_CLOUD_RANGE)
-        pc_range[2], pc_range[5] = pc_range[2] + 1.7, pc_range[5] + 1.7
-        data = {"_BASE_CONFIG_": "cfgs/dataset_configs/waymo_dataset.yaml", "UNLABELED": True,
-                "POINT_CLOUD_RANGE": pc_range, "SAMPLED_INTERVAL": {"train": 1, "test": 1},
-                "DATA_AUGMENTOR": {"DISABLE_AUG_LIST": ["placeholder"], "AUG_CONFIG_LIST": []},
-                "POINT_FEATURE_ENCODING": {"encoding_type": "absolute_coordinates_encoding",
-                                           "used_feature_list": ["x", "y", "z", "intensity"],
-                                           "src_feature_list": ["x", "y", "z", "intensity", "elongation"]},
-                "DATA_PROCESSOR": _plain(base.DATA_CONFIG.DATA_PROCESSOR),
-                "TRAIL_VIEWS": _plain(base.DATA_CONFIG.TRAIL_VIEWS)}
+        views = _plain(base.DATA_CONFIG.TRAIL_VIEWS)
+        views["VIEW_AUG"] = {**views.get("VIEW_AUG", {}), **VIEWS[self.args.views]}
+        data = {"UNLABELED": True, "DATA_AUGMENTOR": {"DISABLE_AUG_LIST": ["placeholder"], "AUG_CONFIG_LIST": []},
+                "DATA_PROCESSOR": _plain(base.DATA_CONFIG.DATA_PROCESSOR), "TRAIL_VIEWS": views}
+        if self.args.pretrain_data == "waymo":
+            if self.args.align == "range":
+                pc_range[2], pc_range[5] = pc_range[2] + 1.7, pc_range[5] + 1.7
+            else:
+                data["SHIFT_COOR"] = [0.0, 0.0, -KITTI_SENSOR_HEIGHT]
+            data.update({"_BASE_CONFIG_": "cfgs/dataset_configs/waymo_dataset.yaml",
+                         "SAMPLED_INTERVAL": {"train": 1, "test": 1},
+                         "POINT_FEATURE_ENCODING": {"encoding_type": "absolute_coordinates_encoding",
+                                                    "used_feature_list": ["x", "y", "z", "intensity"],
+                                                    "src_feature_list": ["x", "y", "z", "intensity", "elongation"]}})
+        else:
+            data["_BASE_CONFIG_"] = "cfgs/dataset_configs/kitti_dataset.yaml"
+        data["POINT_CLOUD_RANGE"] = pc_range
         if self.args.pretrain_voxels == "finetune":
             finetune = cfg_from_yaml_file(DETECTORS[detector][0], EasyDict())
             data["DATA_PROCESSOR"] = _processors_like(data["DATA_PROCESSOR"],
                                                       _plain(finetune.DATA_CONFIG.DATA_PROCESSOR))
         return data
 
-    def waymo_pretrain_cfg(self, detector: str) -> Path:
-        """The pre-training cfg file (`waymo_pretrain_data_cfg`, Waymo's class names: labels are never read)."""
+    def pretrain_cfg_name(self, detector: str) -> str:
+        return f"{detector}_trail_{self.args.pretrain_data}.yaml"
+
+    def pretrain_cfg(self, detector: str) -> Path:
+        """The pre-training cfg file (`pretrain_data_cfg`; with Waymo's class names on the Waymo set: labels are
+        never read)."""
         import yaml
 
-        path = self.out / "cfgs" / f"{detector}_trail_waymo.yaml"
+        path = self.out / "cfgs" / self.pretrain_cfg_name(detector)
         path.parent.mkdir(parents=True, exist_ok=True)
+        body = {"_BASE_CONFIG_": str(REPO / DETECTORS[detector][1])}
+        if self.args.pretrain_data == "waymo":
+            body["CLASS_NAMES"] = ["Vehicle", "Pedestrian", "Cyclist"]
+        body["DATA_CONFIG"] = self.pretrain_data_cfg(detector)
         # parallel pre-trainings of one detector write the same text: each rename is atomic, so no lock
-        _atomic_write(path, yaml.safe_dump({"_BASE_CONFIG_": str(REPO / DETECTORS[detector][1]),
-                                            "CLASS_NAMES": ["Vehicle", "Pedestrian", "Cyclist"],
-                                            "DATA_CONFIG": self.waymo_pretrain_data_cfg(detector)}, sort_keys=False))
+        _atomic_write(path, yaml.safe_dump(body, sort_keys=False))
         return path
 
     def _check_pretrain_cfg(self, detector: str, out_dir: Path) -> None:
         """A finished pre-training is reused only if it was made with the DATA_CONFIG this invocation would use."""
         import yaml
 
-        used = out_dir / f"{detector}_trail_waymo.yaml"  # train.py copies its cfg into the output folder
+        used = out_dir / self.pretrain_cfg_name(detector)  # train.py copies its cfg into the output folder
         if not used.is_file():
             return
         stored = (yaml.safe_load(used.read_text()) or {}).get("DATA_CONFIG")
-        if stored != _plain(self.waymo_pretrain_data_cfg(detector)):
+        if stored != _plain(self.pretrain_data_cfg(detector)):
             raise SystemExit(f"label_efficiency: error: {out_dir} was pre-trained with another DATA_CONFIG than "
                              f"this invocation's (--pretrain_voxels {self.args.pretrain_voxels}, see {used}); "
                              f"use another --out or the options it was made with")
@@ -305,8 +341,8 @@ class Benchmark:
         if ckpt.is_file():
             self._check_pretrain_cfg(detector, out_dir)
             return ckpt
-        args = self._train_args(self.waymo_pretrain_cfg(detector), out_dir, self.sizes.pretrain_epochs,
-                                ["DATA_CONFIG.DATA_PATH", self.waymo, *VARIANTS[variant]])
+        args = self._train_args(self.pretrain_cfg(detector), out_dir, self.sizes.pretrain_epochs,
+                                ["DATA_CONFIG.DATA_PATH", self.pretrain_root, *VARIANTS[variant]])
         _run([self.py, __file__, "--seeded_train", "0", "--", *args], out_dir / "run.log", self.threads)
         return ckpt
 
@@ -740,6 +776,15 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     p.add_argument("--jobs", type=int, default=min(2, CORES),
                    help="runs at a time, the cores split between them (default 2, 1 on a 1-core machine: on 2 cores "
                         "two 1-thread runs are ~1.5x faster than one 2-thread run)")
+    p.add_argument("--pretrain_data", choices=("waymo", "kitti"), default="waymo",
+                   help="unlabelled pre-training set: Waymo-format (cross-domain, default) or KITTI-format frames of "
+                        "another simulator seed (in-domain); --waymo_frames sets its size either way")
+    p.add_argument("--align", choices=("shift", "range"), default="shift",
+                   help="Waymo -> KITTI: SHIFT_COOR [0, 0, -1.73] on the Waymo points (default) or the z range "
+                        "shifted by +1.7 m (the earlier rows)")
+    p.add_argument("--views", choices=sorted(VIEWS), default="paper",
+                   help="per-view augmentation of the pre-training: the paper's (flips, rotation, scaling) or a "
+                        "shift per view only")
     p.add_argument("--pretrain_voxels", choices=("finetune", "cfg"), default="finetune",
                    help="pre-training voxel size / voxel cap / sampled points: the fine-tuning cfg's (default) or the "
                         "pre-training cfg's own (second_tiny_kitti.yaml: 0.2 m x/y voxels)")

@@ -243,14 +243,37 @@ def test_default_sizes_and_jobs_fit_a_night_on_two_cores():
 
 def test_pretraining_takes_the_fine_tuning_voxels_by_default(tmp_path):
     bench = le.Benchmark(le.parse_args(["--out", str(tmp_path), "--dry_run"]))
-    voxels = {p["NAME"]: p for p in bench.waymo_pretrain_data_cfg("second")["DATA_PROCESSOR"]}
+    voxels = {p["NAME"]: p for p in bench.pretrain_data_cfg("second")["DATA_PROCESSOR"]}
     assert voxels["transform_points_to_voxels"]["VOXEL_SIZE"] == [0.1, 0.1, 0.1]  # second_tiny.yaml's
     assert voxels["transform_points_to_voxels"]["MAX_NUMBER_OF_VOXELS"] == {"train": 16000, "test": 40000}
     own = le.Benchmark(le.parse_args(["--out", str(tmp_path), "--pretrain_voxels", "cfg", "--dry_run"]))
-    own_voxels = {p["NAME"]: p for p in own.waymo_pretrain_data_cfg("second")["DATA_PROCESSOR"]}
+    own_voxels = {p["NAME"]: p for p in own.pretrain_data_cfg("second")["DATA_PROCESSOR"]}
     assert own_voxels["transform_points_to_voxels"]["VOXEL_SIZE"] == [0.2, 0.2, 0.1]  # second_tiny_kitti.yaml's
-    points = {p["NAME"]: p for p in bench.waymo_pretrain_data_cfg("pointrcnn")["DATA_PROCESSOR"]}
+    points = {p["NAME"]: p for p in bench.pretrain_data_cfg("pointrcnn")["DATA_PROCESSOR"]}
     assert points["sample_points"]["NUM_POINTS"] == {"train": 4096, "test": 4096}
+
+
+def test_pretraining_sets_alignment_and_views(tmp_path):
+    """Waymo -> KITTI: SHIFT_COOR lowers Waymo's road (z = 0) to KITTI's -1.73 m by default (`--align range` keeps
+    the earlier z-range shift instead); `--pretrain_data kitti` pre-trains in-domain; `--views translate` replaces
+    the per-view flips / rotation / scaling by a shift."""
+    def data_cfg(*argv):
+        return le.Benchmark(le.parse_args(["--out", str(tmp_path), "--dry_run", *argv])).pretrain_data_cfg("second")
+
+    aligned = data_cfg()
+    assert aligned["SHIFT_COOR"] == [0.0, 0.0, -1.73] and aligned["POINT_CLOUD_RANGE"][2::3] == [-3, 1]
+    assert aligned["_BASE_CONFIG_"].endswith("waymo_dataset.yaml")
+    ranged = data_cfg("--align", "range")
+    assert "SHIFT_COOR" not in ranged and ranged["POINT_CLOUD_RANGE"][2::3] == pytest.approx([-1.3, 2.7])
+    indomain = data_cfg("--pretrain_data", "kitti")
+    assert indomain["_BASE_CONFIG_"].endswith("kitti_dataset.yaml") and "SHIFT_COOR" not in indomain
+    assert aligned["TRAIL_VIEWS"]["VIEW_AUG"]["ROT_RANGE"] == pytest.approx([-3.14159265, 3.14159265])
+    shifted = data_cfg("--views", "translate")["TRAIL_VIEWS"]["VIEW_AUG"]
+    assert shifted["ROT_RANGE"] == [0.0, 0.0] and shifted["SCALE_RANGE"] == [1.0, 1.0] and not shifted["FLIP_X"]
+    assert shifted["TRANSLATE_STD"] == [2.0, 2.0, 0.2] and shifted["MAX_POINTS"] == 20000  # the rest kept
+    bench = le.Benchmark(le.parse_args(["--out", str(tmp_path), "--dry_run", "--pretrain_data", "kitti"]))
+    assert bench.pretrain_root.name == "sim_kitti_unlabeled" and bench.pretrain_cfg("second").name == \
+        "second_trail_kitti.yaml"
 
 
 def test_a_pretraining_made_with_other_voxels_is_not_reused(tmp_path):
@@ -260,7 +283,7 @@ def test_a_pretraining_made_with_other_voxels_is_not_reused(tmp_path):
     run_dir = tmp_path / "runs" / "second" / "pretrain_trail"
     (run_dir / "ckpt").mkdir(parents=True)
     (run_dir / "ckpt" / f"checkpoint_epoch_{own.sizes.pretrain_epochs}.pth").write_bytes(b"x")
-    cfg = yaml.safe_load(own.waymo_pretrain_cfg("second").read_text())
+    cfg = yaml.safe_load(own.pretrain_cfg("second").read_text())
     (run_dir / "second_trail_waymo.yaml").write_text(yaml.safe_dump(cfg))  # what train.py keeps of its cfg
     assert own.pretrain("second", "trail").name == f"checkpoint_epoch_{own.sizes.pretrain_epochs}.pth"
     default = le.Benchmark(le.parse_args(["--out", str(tmp_path), "--dry_run"]))
@@ -275,10 +298,10 @@ def test_parallel_pretrainings_write_their_shared_cfg_safely(tmp_path):
 
     bench = le.Benchmark(le.parse_args(["--out", str(tmp_path), "--jobs", "2", "--dry_run"]))
     with ThreadPoolExecutor(max_workers=8) as pool:
-        paths = list(pool.map(lambda _: bench.waymo_pretrain_cfg("second"), range(16)))
+        paths = list(pool.map(lambda _: bench.pretrain_cfg("second"), range(16)))
     assert len(set(paths)) == 1
     cfg = yaml.safe_load(paths[0].read_text())
-    assert cfg["DATA_CONFIG"] == bench.waymo_pretrain_data_cfg("second")
+    assert cfg["DATA_CONFIG"] == bench.pretrain_data_cfg("second")
     assert sorted(p.name for p in paths[0].parent.iterdir()) == ["second_trail_waymo.yaml"]  # no temp files left
 
 
