@@ -1,8 +1,9 @@
 """The paper's label-efficiency protocol on the simulator (scripts/benchmark_label_efficiency.sh runs this).
 
 Pre-train on a Waymo-format simulated set (no labels), fine-tune on a KITTI-format simulated set with 20 / 50 /
-100 % of the labels (`DATA_CONFIG.LABEL_RATIO`), three ways — from scratch, ProposalContrast-style pre-training
-(`MODEL.TRAIL.DESCRIPTOR.ENABLED False`: backbone features only) and TraIL-Det — over several seeds, and report
+100 % of the labels (`DATA_CONFIG.LABEL_RATIO`), three ways — from scratch, ProposalContrast's pre-training
+(`MODEL.TRAIL.DESCRIPTOR.ENABLED False` and `MODEL.TRAIL.ENCODER proposalcontrast`: backbone features only, its
+vector-attention encoder) and TraIL-Det — over several seeds, and report
 the mean +- std of the moderate mAP (3D AP at R40 over Car / Pedestrian / Cyclist, KITTI evaluator). At 20 %
 it also runs the paper's Table 3 axes: k = 5 / 7 / 10 (`DESCRIPTOR.K`), multi-head attention off
 (`MAE.NUM_HEADS 1`) and R-TraIL (`DESCRIPTOR.RING_RESTRICTED True`), for the detectors of `--ablation_detectors`
@@ -81,7 +82,9 @@ DETECTORS = {
 # pre-training variant -> --set overrides of MODEL.TRAIL (None: fine-tune from scratch)
 VARIANTS: Dict[str, Optional[List[str]]] = {
     "scratch": None,
-    "proposalcontrast": ["MODEL.TRAIL.DESCRIPTOR.ENABLED", "False"],
+    # ProposalContrast's own pre-training: the descriptor off and its encoder (one vector-attention layer with the
+    # relative-position MLP, trail/pc_encoder.py); the earlier rows (docs/benchmarks_history.md) kept the TraIL MAE
+    "proposalcontrast": ["MODEL.TRAIL.DESCRIPTOR.ENABLED", "False", "MODEL.TRAIL.ENCODER", "proposalcontrast"],
     "trail": [],
     "trail_k5": ["MODEL.TRAIL.DESCRIPTOR.K", "5"],
     "trail_k10": ["MODEL.TRAIL.DESCRIPTOR.K", "10"],
@@ -111,7 +114,8 @@ UNLABELED_KITTI_SEED = 7  # --pretrain_data kitti: another simulator seed than t
 MAIN_VARIANTS = ("scratch", "proposalcontrast", "trail")
 ABLATION_VARIANTS = ("trail_k5", "trail", "trail_k10", "trail_single_head", "trail_r_trail")
 PAIRS = (("trail", "scratch"), ("proposalcontrast", "scratch"), ("trail", "proposalcontrast"))  # paired differences
-LABELS = {"scratch": "Scratch", "proposalcontrast": "ProposalContrast-style (TraIL off)", "trail": "TraIL-Det (k=7)",
+LABELS = {"scratch": "Scratch", "proposalcontrast": "ProposalContrast (its encoder, TraIL off)",
+          "trail": "TraIL-Det (k=7)",
           "trail_k5": "TraIL-Det k=5", "trail_k10": "TraIL-Det k=10", "trail_single_head": "TraIL-Det, 1 head",
           "trail_r_trail": "TraIL-Det, R-TraIL"}
 

@@ -127,7 +127,7 @@ def test_run_reports_mean_and_std_over_seeds(tmp_path, monkeypatch, jobs):
     # Table-3 rows in the paper's order (scratch, TraIL off, k = 5, k = 7), each paired with scratch and with k = 7
     table3 = text[text.index("Table-3 axes"):]
     rows = [line.split(" | ")[0] for line in table3.splitlines() if line.startswith("| ") and "---" not in line]
-    assert rows == ["| variant", "| Scratch", "| ProposalContrast-style (TraIL off)", "| TraIL-Det k=5",
+    assert rows == ["| variant", "| Scratch", "| ProposalContrast (its encoder, TraIL off)", "| TraIL-Det k=5",
                     "| TraIL-Det (k=7)"]
     assert "| TraIL-Det k=5 | 3.00 ± 1.41 (n=2) | +0.00 ± 0.00 (n=2, above in 0/2) | " \
            "-5.00 ± 0.00 (n=2, above in 0/2) |" in text
@@ -169,7 +169,7 @@ def test_report_only_tabulates_the_finished_runs_and_trains_nothing(tmp_path, mo
     assert "report only: 4 of 12 runs finished" in out and "proposalcontrast 20% seed 0" in out
     text = (bench.out / "results.md").read_text()
     assert "| Scratch | 3.00 ± 1.41 (n=2) | 9.00 (n=1) |" in text
-    assert "| ProposalContrast-style (TraIL off) | n/a | n/a |" in text
+    assert "| ProposalContrast (its encoder, TraIL off) | n/a | n/a |" in text
     assert "4 of the 12 runs of this plan finished" in text and "Wall time: 10.0 min" in text
     assert "| TraIL-Det (k=7) − Scratch | +5.00 (n=1, above in 1/1) | n/a |" in text  # seed 0 only
     assert text in md.read_text()
