@@ -101,7 +101,8 @@ def test_probe_command_scores_a_checkpoint_against_random_inits(tiny_kitti, tmp_
                                           "--random_inits", "1", "--data_path", str(tiny_kitti),
                                           "--score_split", "train", "--out", str(out)]))
     assert list(results) == ["seed 7", "random init, seed 0"]
-    assert 0.0 < results["seed 7"]["Car_ap"] <= 1.0 and results["seed 7"]["Car_ap"] != results["random init, seed 0"]["Car_ap"]
+    ours, random_init = results["seed 7"]["Car_ap"], results["random init, seed 0"]["Car_ap"]
+    assert 0.0 < ours <= 1.0 and ours != random_init  # the checkpoint was loaded (not a second seed-0 init)
     saved = json.loads((out / "probe.json").read_text())
     assert saved["results"]["seed 7"]["Car_ap"] == pytest.approx(results["seed 7"]["Car_ap"])
     assert (out / "probe.png").stat().st_size > 1000 and "| seed 7 |" in (out / "probe.md").read_text()
