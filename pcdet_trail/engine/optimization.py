@@ -418,6 +418,26 @@ def build_scheduler(optimizer: Optimizer, total_iters_each_epoch: int, total_epo
     return scheduler, warmup
 
 
+def freeze_zero_scaled(optimizer: Optimizer) -> int:
+    """Parameters at LR factor 0 stop requiring gradients; returns how many tensors.
+
+    At LR 0 they never move (the decoupled decay is `1 - wd * 0`), so the trajectory is the same, but backward no
+    longer runs through a frozen backbone: a frozen-backbone fine-tuning costs a forward pass there, not a backward.
+    BatchNorm layers in them still run on batch statistics in train mode (their running statistics update).
+    """
+    frozen = 0
+    for group in optimizer.param_groups:
+        if group.get("lr_scale", 1.0) == 0.0:
+            for p in group["params"]:
+                if p.requires_grad:
+                    p.requires_grad_(False)
+                    frozen += 1
+    if frozen and not any(p.requires_grad for g in optimizer.param_groups for p in g["params"]):
+        raise ConfigError("OPTIMIZATION.LR_SCALE sets every parameter's factor to 0: nothing would train "
+                          "(keep at least the head above 0, e.g. backbone_3d:0,backbone_2d:0)")
+    return frozen
+
+
 def describe_lr_scales(optimizer: Optimizer) -> str:
     """One log line: parameter tensors per LR factor (OPTIMIZATION.LR_SCALE)."""
     counts: Dict[float, int] = {}

@@ -15,7 +15,7 @@ from pcdet_trail.engine.amp import log_once, resolve_amp
 from pcdet_trail.engine.eval_utils import repeat_eval_ckpt
 from pcdet_trail.engine.experiment import (RunContext, copy_cfg_file, experiment_dir, log_run_header, make_logger,
                                            per_process_batch_size, require_file, setup_run, timestamp)
-from pcdet_trail.engine.optimization import build_optimizer, build_scheduler, describe_lr_scales
+from pcdet_trail.engine.optimization import build_optimizer, build_scheduler, describe_lr_scales, freeze_zero_scaled
 from pcdet_trail.engine.tb_logger import create_summary_writer
 from pcdet_trail.engine.train_utils import (TrainSettings, TrainStats, load_with_optimizer, remove_stale_temp_files,
                                             resume_from_latest, train_model)
@@ -106,6 +106,9 @@ def main(args: argparse.Namespace, cfg: Any) -> Dict[str, Any]:
     optimizer = build_optimizer(model, cfg.OPTIMIZATION)
     if cfg.OPTIMIZATION.get("LR_SCALE"):
         logger.info(describe_lr_scales(optimizer))
+        frozen = freeze_zero_scaled(optimizer)
+        if frozen:
+            logger.info(f"OPTIMIZATION.LR_SCALE: {frozen} parameter tensors at 0 x LR frozen (no gradient computed)")
     start_iter, start_epoch = _load_weights(model, optimizer, args, ckpt_dir, ctx, logger)
     model.train()  # before DDP, to support fixed parameters
     if ctx.distributed:

@@ -5,7 +5,7 @@ import torch.nn as nn
 from easydict import EasyDict
 
 from pcdet_trail.config import cfg_from_list, cfg_from_yaml_file
-from pcdet_trail.engine.optimization import build_optimizer, build_scheduler, lr_scale_of
+from pcdet_trail.engine.optimization import build_optimizer, build_scheduler, freeze_zero_scaled, lr_scale_of
 from pcdet_trail.utils.checkpoint import checkpoint_state, save_checkpoint
 from pcdet_trail.utils.errors import ConfigError
 
@@ -79,6 +79,41 @@ def test_factor_zero_freezes_under_decoupled_weight_decay_and_factor_one_trains(
     for name, value in net.backbone_3d.named_parameters():
         assert torch.equal(value, frozen[name]), name
     assert all(not torch.equal(v, trained[k]) for k, v in net.backbone_2d.named_parameters())
+
+
+def _train_five_steps(freeze: bool) -> Detector:
+    torch.manual_seed(0)
+    net = Detector()
+    optim_cfg = onecycle_cfg(backbone_3d=0.0, backbone_2d=0.0)
+    optimizer = build_optimizer(net, optim_cfg)
+    if freeze:
+        assert freeze_zero_scaled(optimizer) == 7  # conv w, BN w / b; conv w / b, BN w / b
+    scheduler, _ = build_scheduler(optimizer, 5, 1, -1, optim_cfg)
+    torch.manual_seed(1)
+    for step in range(5):
+        scheduler.step(step)
+        optimizer.zero_grad()
+        net(torch.randn(2, 3, 6, 6)).pow(2).sum().backward()
+        if freeze:
+            assert all(p.grad is None for p in [*net.backbone_3d.parameters(), *net.backbone_2d.parameters()])
+            assert net.dense_head.weight.grad is not None
+        optimizer.step()
+    return net
+
+
+def test_freezing_factor_zero_skips_their_backward_and_keeps_the_trajectory():
+    frozen, at_lr_zero = _train_five_steps(freeze=True), _train_five_steps(freeze=False)
+    for (name, a), b in zip(frozen.state_dict().items(), at_lr_zero.state_dict().values()):
+        assert torch.allclose(a.float(), b.float(), atol=1e-7), name  # BN running statistics included
+    torch.manual_seed(0)
+    assert not torch.equal(frozen.dense_head.weight, Detector().dense_head.weight)  # the head trained
+
+
+def test_freezing_everything_is_an_error():
+    net = Detector()
+    optimizer = build_optimizer(net, onecycle_cfg(backbone_3d=0.0, backbone_2d=0.0, dense_head=0.0))
+    with pytest.raises(ConfigError, match="sets every parameter's factor to 0: nothing would train"):
+        freeze_zero_scaled(optimizer)
 
 
 def test_a_lower_factor_moves_the_weights_less():
