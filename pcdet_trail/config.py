@@ -32,6 +32,7 @@ OPTIONAL_KEYS = {
     "OPTIMIZATION.SKIP_NONFINITE_LOSS": False,
     "OPTIMIZATION.FIND_UNUSED_PARAMETERS": False,
     "OPTIMIZATION.LR_SCALE": {},  # --set OPTIMIZATION.LR_SCALE backbone_3d:0.1,backbone_2d:0.1
+    "MODEL.TRAIL.ENCODER": "mae",  # TraIL-Det cfgs older than the key: --set MODEL.TRAIL.ENCODER proposalcontrast
 }
 
 

@@ -335,3 +335,27 @@ def test_backbone_lr_scale_fine_tunes_the_pretrained_modules_slower_in_their_own
     assert unscaled.finetune_dir("second", "trail", 0.2, 0).name == "finetune_trail_r20_s0"
     with pytest.raises(SystemExit):
         le.parse_args(["--backbone_lr_scale", "-1"])
+
+
+@pytest.mark.parametrize("detector", sorted(le.DETECTORS))
+def test_every_variant_and_view_setting_applies_to_the_shipped_pretraining_cfgs(detector):
+    """The driver's --set overrides of each pre-training variant and each --views setting name keys that the
+    shipped TraIL-Det cfgs have, with types they accept (train.py refuses an unknown key before training)."""
+    from easydict import EasyDict
+
+    from pcdet_trail.config import cfg_from_list, cfg_from_yaml_file
+
+    pretrain_cfg = REPO / le.DETECTORS[detector][1]
+    for name, overrides in le.VARIANTS.items():
+        if overrides is None:
+            continue
+        cfg = cfg_from_list(overrides, cfg_from_yaml_file(pretrain_cfg, EasyDict()))
+        for key, value in zip(overrides[0::2], overrides[1::2]):
+            node = cfg
+            for part in key.split("."):
+                node = node[part]
+            assert str(node) == value, (name, key)
+    for views, keys in le.VIEWS.items():
+        cfg = cfg_from_yaml_file(pretrain_cfg, EasyDict())
+        view_aug = cfg.DATA_CONFIG.TRAIL_VIEWS.VIEW_AUG
+        assert set(keys) <= set(view_aug) | {"TRANSLATE_STD"}, views

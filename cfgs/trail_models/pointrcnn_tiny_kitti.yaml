@@ -47,6 +47,7 @@ MODEL:
 
     TRAIL:
         NEIGHBOUR_POOL: 8192
+        ENCODER: mae  # mae: the TraIL MAE (3 attention layers) | proposalcontrast: ProposalContrast's proposal encoder
         MAE: {D_MODEL: null, ATTN_CHANNELS: 32, NUM_LAYERS: 3, NUM_HEADS: 4, FFN_CHANNELS: null, DROPOUT: 0.0, RELATIVE_TO: input}
         HEAD: {HIDDEN: 64, EMBED: 32, NUM_PROTOTYPES: 16}
 

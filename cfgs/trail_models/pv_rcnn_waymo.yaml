@@ -67,6 +67,7 @@ MODEL:
         NSAMPLE: 16
         RADIUS: 1.0
         NEIGHBOUR_POOL: 65536
+        ENCODER: mae  # mae: the TraIL MAE (3 attention layers) | proposalcontrast: ProposalContrast's proposal encoder
         DESCRIPTOR:
             ENABLED: True          # False: ProposalContrast-style baseline (backbone features only)
             K: 7

@@ -48,6 +48,7 @@ MODEL:
         NSAMPLE: 16
         RADIUS: 1.0
         NEIGHBOUR_POOL: 8192
+        ENCODER: mae  # mae: the TraIL MAE (3 attention layers) | proposalcontrast: ProposalContrast's proposal encoder
         DESCRIPTOR:
             ENABLED: True
             K: 7

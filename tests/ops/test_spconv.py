@@ -291,7 +291,9 @@ def test_two_threads_are_bit_identical_and_exact(torch_threads):
             torch.testing.assert_close(y.features, dense_at(x, conv, y.indices), atol=1e-5, rtol=1e-5)
 
 
-def test_two_threads_backward_is_bit_identical(torch_threads):
+def test_two_threads_backward_is_bit_identical(torch_threads, blas_thread_invariant):
+    """The same bits run to run at 2 threads, and at 1 vs 2 threads wherever this CPU's BLAS keeps a grad_w-like
+    reduction's bits at both thread counts (else to float32 rounding of that reduction)."""
     x = random_tensor(1500, 16, shape=[10, 40, 40], seed=11)
     net = spconv.SparseSequential(spconv.SubMConv3d(16, 16, 3, indice_key="s"),
                                   spconv.SparseConv3d(16, 48, 3, 2, 1, indice_key="d"),  # torch.mm path
@@ -304,11 +306,17 @@ def test_two_threads_backward_is_bit_identical(torch_threads):
         (net(x.replace_feature(features)).features * weights).sum().backward()
         return [features.grad] + [p.grad.clone() for p in net.parameters()]
 
-    single = grads()
+    with torch_threads(1):
+        single = grads()
     with torch_threads(2):
         runs = [grads(), grads()]
+    exact = blas_thread_invariant(1500, 16, 48) and blas_thread_invariant(800, 48, 8)
     for a, b, c in zip(single, *runs):
-        assert torch.equal(a, b) and torch.equal(b, c)
+        assert torch.equal(b, c)
+        if exact:
+            assert torch.equal(a, b)
+        else:
+            torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5)
 
 
 def _torch_path_only(monkeypatch) -> None:

@@ -151,10 +151,12 @@ def test_empty_offsets_and_empty_inputs(layer, channels):
 
 
 @pytest.mark.parametrize("channels", [NARROW, WIDE], ids=["narrow", "wide"])
-def test_backward_bit_identical_at_one_and_two_threads(channels, torch_threads):
-    """Float32 grads of a SubM -> SparseConv3d -> SparseInverseConv3d stack: the same bits run to run and at
-    1 and 2 threads (the wide layers' parallel gathers and scatters split by rows). Not at 3 on a 2-core
-    machine: MKL's GEMMs then change their blocking, before and after this backward alike."""
+def test_backward_bit_identical_at_one_and_two_threads(channels, torch_threads, blas_thread_invariant):
+    """Float32 grads of a SubM -> SparseConv3d -> SparseInverseConv3d stack: the same bits run to run at 2
+    threads, and at 1 vs 2 threads (the wide layers' parallel gathers and scatters split by rows) wherever the
+    BLAS's own GEMM is thread-invariant on this CPU; where it is not, 1 vs 2 agree to float32 rounding of the
+    GEMM's reduction. Not at 3 on a 2-core machine: MKL's GEMMs then change their blocking, before and after
+    this backward alike."""
     c_in, c_out = channels
     torch.manual_seed(0)
     net = spconv.SparseSequential(spconv.SubMConv3d(c_in, c_out, 3, bias=False, indice_key="s"),
@@ -173,12 +175,15 @@ def test_backward_bit_identical_at_one_and_two_threads(channels, torch_threads):
 
     with torch_threads(1):
         single = grads()
-    runs = []
-    for threads in (2, 2):
-        with torch_threads(threads):
-            runs.append(grads())
-    for run in runs:
-        assert all(torch.equal(a, b) for a, b in zip(single, run))
+    with torch_threads(2):
+        runs = [grads(), grads()]
+    assert all(torch.equal(a, b) for a, b in zip(*runs))
+    fused = c_in * c_out <= functional._FUSED_MAX_WEIGHTS
+    if fused or blas_thread_invariant(1200, c_in, c_out):
+        assert all(torch.equal(a, b) for a, b in zip(single, runs[0]))
+    else:
+        for a, b in zip(single, runs[0]):
+            torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("num_parts", [1, 2, 3, 7])
