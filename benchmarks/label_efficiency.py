@@ -33,7 +33,10 @@ KITTI-format frames of another simulator seed); `--views paper` (default: flips,
 Fine-tuning LR of a pre-trained backbone: `--backbone_lr_scale F` fine-tunes the pre-trained variants with
 `OPTIMIZATION.LR_SCALE` F on every module the pre-training checkpoint holds (SECOND: backbone_3d, backbone_2d), the
 head at the cfg's LR, into their own folders (`finetune_<variant>_lrs<F>_r<R>_s<S>`); scratch runs are shared
-with the unscaled plan (scratch has nothing pre-trained to protect).
+with the unscaled plan (scratch has nothing pre-trained to protect), unless `--scale_scratch` scales the same modules
+of scratch too (its own folders): the control of a frozen-backbone (F = 0, the modules frozen) or slow-backbone
+fine-tuning, a random backbone under the same per-module LR. `--variants` runs a subset of the main variants (e.g.
+`--variants scratch trail` for a control that does not need the ProposalContrast baseline).
 
 Resumable: every run writes into its own folder and a finished run is recognised by its result file
 (`ckpt/checkpoint_epoch_<E>.pth` for pre-training, `eval/.../result.txt` for fine-tuning) and skipped; a run
@@ -226,7 +229,7 @@ class Benchmark:
         runs = []
         for s in self.args.seeds:
             for r in self.args.ratios:
-                runs += [(v, r, s) for v in MAIN_VARIANTS]
+                runs += [(v, r, s) for v in self.args.variants]
                 if r == 0.2 and detector in self.args.ablation_detectors:
                     runs += [(v, r, s) for v in self.args.ablations if v != "trail"]
         return runs
@@ -351,8 +354,9 @@ class Benchmark:
         return ckpt
 
     def lr_scaled(self, variant: str) -> bool:
-        """Whether this variant's fine-tunes run with --backbone_lr_scale (pre-trained variants only)."""
-        return self.args.backbone_lr_scale is not None and VARIANTS[variant] is not None
+        """Whether this variant's fine-tunes run with --backbone_lr_scale (pre-trained variants; scratch too with
+        --scale_scratch)."""
+        return self.args.backbone_lr_scale is not None and (VARIANTS[variant] is not None or self.args.scale_scratch)
 
     def finetune_dir(self, detector: str, variant: str, ratio: float, seed: int) -> Path:
         scaled = f"_lrs{self.args.backbone_lr_scale:g}" if self.lr_scaled(variant) else ""
@@ -374,11 +378,11 @@ class Benchmark:
                 "DATA_CONFIG.LABEL_RATIO_SEED", seed]
         extra = []
         if VARIANTS[variant] is not None:
-            ckpt = self.pretrain(detector, variant)
-            extra = ["--pretrained_model", ckpt]
-            if self.lr_scaled(variant):
-                sets += ["OPTIMIZATION.LR_SCALE", ",".join(f"{m}:{self.args.backbone_lr_scale:g}"
-                                                           for m in pretrained_modules(ckpt))]
+            extra = ["--pretrained_model", self.pretrain(detector, variant)]
+        if self.lr_scaled(variant):  # scratch: the modules a TraIL-Det checkpoint of this detector holds
+            ckpt = self.pretrain(detector, variant if VARIANTS[variant] is not None else "trail")
+            sets += ["OPTIMIZATION.LR_SCALE", ",".join(f"{m}:{self.args.backbone_lr_scale:g}"
+                                                       for m in pretrained_modules(ckpt))]
         args = self._train_args(DETECTORS[detector][0], out_dir, epochs, sets, extra)
         _run([self.py, __file__, "--seeded_train", seed, "--", *args], out_dir / "run.log", self.threads)
         return result
@@ -498,8 +502,12 @@ class Benchmark:
               f"{list(self.args.seeds)}. Metric: moderate mAP, 3D AP R40 over {', '.join(CLASSES)} on the val half, "
               f"mean ± std over seeds.", ""]
         if self.args.backbone_lr_scale is not None:
-            md += [f"Fine-tuning: the pre-trained variants' backbones at {self.args.backbone_lr_scale:g} x the LR "
-                   f"(`--backbone_lr_scale`, `OPTIMIZATION.LR_SCALE`), the head at the cfg's; scratch unscaled.", ""]
+            whose = "every variant's backbone, scratch's too," if self.args.scale_scratch else \
+                "the pre-trained variants' backbones"
+            frozen = " (0: frozen)" if self.args.backbone_lr_scale == 0 else ""
+            md += [f"Fine-tuning: {whose} at {self.args.backbone_lr_scale:g} x the LR{frozen} (`--backbone_lr_scale`, "
+                   f"`OPTIMIZATION.LR_SCALE`), the head at the cfg's"
+                   + ("." if self.args.scale_scratch else "; scratch unscaled."), ""]
         if self.args.report_only:
             md += [f"Report only (`--report_only`): {total - missing} of the {total} runs of this plan finished; "
                        "a cell's n counts its finished seeds.", ""]
@@ -587,7 +595,9 @@ class Benchmark:
         return path
 
     def _plot_suffix(self) -> str:
-        return "" if self.args.backbone_lr_scale is None else f"_lrs{self.args.backbone_lr_scale:g}"
+        if self.args.backbone_lr_scale is None:
+            return ""
+        return f"_lrs{self.args.backbone_lr_scale:g}" + ("_all" if self.args.scale_scratch else "")
 
 
 @contextlib.contextmanager
@@ -794,7 +804,11 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
                         "pre-training cfg's own (second_tiny_kitti.yaml: 0.2 m x/y voxels)")
     p.add_argument("--backbone_lr_scale", type=float, default=None,
                    help="fine-tune the pre-trained variants with OPTIMIZATION.LR_SCALE F on the pre-trained modules "
-                        "(their own run folders; scratch unscaled)")
+                        "(their own run folders; scratch unscaled unless --scale_scratch); 0 freezes them")
+    p.add_argument("--scale_scratch", action="store_true",
+                   help="with --backbone_lr_scale: scratch's backbone modules at the same scale (the control)")
+    p.add_argument("--variants", nargs="+", default=list(MAIN_VARIANTS), choices=list(MAIN_VARIANTS),
+                   help="main variants to run (default all three)")
     p.add_argument("--workers", type=int, default=0)
     p.add_argument("--benchmarks_md", default=None,
                    help="markdown file appended to (default BENCHMARKS.md; --smoke: <out>/BENCHMARKS.md)")
@@ -814,6 +828,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
             p.error(f"--ratios: {r} is not in (0, 1]")
     if args.backbone_lr_scale is not None and not args.backbone_lr_scale >= 0:
         p.error(f"--backbone_lr_scale: expected a number >= 0, got {args.backbone_lr_scale}")
+    if args.scale_scratch and args.backbone_lr_scale is None:
+        p.error("--scale_scratch: needs --backbone_lr_scale F (the scale scratch's backbone gets)")
     for key in ("jobs", "finetune_iters", "finetune_epochs", "pretrain_epochs", "kitti_frames", "waymo_frames"):
         value = getattr(args, key)
         if value is not None and value < 1:

@@ -337,6 +337,36 @@ def test_backbone_lr_scale_fine_tunes_the_pretrained_modules_slower_in_their_own
         le.parse_args(["--backbone_lr_scale", "-1"])
 
 
+def test_scale_scratch_freezes_the_same_modules_of_scratch_in_its_own_folder(tmp_path, monkeypatch):
+    """--backbone_lr_scale 0 --scale_scratch: the frozen-backbone control, a random backbone frozen like the
+    pre-trained one (the modules a TraIL-Det checkpoint holds); --variants restricts the main variants."""
+    import torch
+
+    ckpt = tmp_path / "pretrain.pth"
+    torch.save({"model_state": {"backbone_3d.conv.weight": torch.zeros(1),
+                                "backbone_2d.blocks.0.weight": torch.zeros(1)}}, ckpt)
+    argv = ["--out", str(tmp_path / "le"), "--backbone_lr_scale", "0", "--scale_scratch", "--variants", "scratch",
+            "trail", "--ablations", "--seeds", "0", "--ratios", "0.2", "--dry_run"]
+    bench = le.Benchmark(le.parse_args(argv))
+    assert bench.finetune_runs("second") == [("scratch", 0.2, 0), ("trail", 0.2, 0)]
+    pretrained = []
+    monkeypatch.setattr(bench, "pretrain", lambda detector, variant: pretrained.append(variant) or ckpt)
+    commands = []
+
+    def fake_run(cmd, log_file, threads=None):
+        commands.append([str(c) for c in cmd])
+
+    monkeypatch.setattr(le, "_run", fake_run)
+    scratch = bench.finetune("second", "scratch", 0.2, 0)
+    assert "finetune_scratch_lrs0_r20_s0" in str(scratch) and pretrained == ["trail"]
+    cmd = commands[0]
+    assert cmd[cmd.index("OPTIMIZATION.LR_SCALE") + 1] == "backbone_3d:0,backbone_2d:0"
+    assert "--pretrained_model" not in cmd
+    assert bench._plot_suffix() == "_lrs0_all"
+    with pytest.raises(SystemExit):
+        le.parse_args(["--scale_scratch"])
+
+
 @pytest.mark.parametrize("detector", sorted(le.DETECTORS))
 def test_every_variant_and_view_setting_applies_to_the_shipped_pretraining_cfgs(detector):
     """The driver's --set overrides of each pre-training variant and each --views setting name keys that the
