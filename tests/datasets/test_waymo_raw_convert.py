@@ -2,6 +2,7 @@
 processed layout read by WaymoDataset, parallel workers, resuming, update_info_only and bad files."""
 import logging
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -158,3 +159,27 @@ def test_bad_raw_files_stop_with_one_line_naming_file_and_record(raw_root, tmp_p
     corrupt[len(corrupt) // 2] ^= 0xFF
     first.write_bytes(bytes(corrupt))
     assert f"{first}: record 0: payload CRC mismatch" in _run_cli_error(root, capsys)
+
+
+def test_conversion_benchmark_times_ours_and_says_why_openpcdet_is_missing(tmp_path, monkeypatch, capsys):
+    """benchmarks/bench_waymo_convert.py on one tiny segment: our row is filled, the OpenPCDet row names the three
+    variables it needs when they are unset, and the JSON holds our frame count."""
+    import importlib.util
+    import json
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_waymo_convert.py"
+    spec = importlib.util.spec_from_file_location("bench_waymo_convert", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    for key in bench.ORACLE_ENV:
+        monkeypatch.delenv(key, raising=False)
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    out = tmp_path / "figures.json"
+    assert bench.main(["--segments", "1", "--frames", "2", "--azimuth_steps", "128", "--out", str(tmp_path / "w"),
+                       "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    ours_row = next(line for line in text.splitlines() if line.startswith("| ours"))
+    assert ours_row.split("|")[2].strip() == "2" and float(ours_row.split("|")[3]) > 0
+    assert "not run: set WAYMO_TF_PYTHON, OPENPCDET_ROOT, WAYMO_OD_ROOT" in text
+    figures = json.loads(out.read_text())
+    assert figures["ours"]["frames"] == 2 and figures["openpcdet"] is None

@@ -12,10 +12,9 @@ The per-segment pkls must be byte-identical; the frames must have the same shape
 elongation and NLZ columns bit for bit; x, y, z agree to float32 rounding (TensorFlow's sin / cos and 4x4 inverse
 round differently from numpy's in the last bit).
 """
-import ast
+import importlib.util
 import os
 import pickle
-import shutil
 import subprocess
 from pathlib import Path
 
@@ -32,8 +31,6 @@ TF_PYTHON, OPENPCDET_ROOT, WAYMO_OD_ROOT = (os.environ.get(k, "") for k in ("WAY
 pytestmark = pytest.mark.skipif(not (TF_PYTHON and OPENPCDET_ROOT and WAYMO_OD_ROOT),
                                 reason="set WAYMO_TF_PYTHON, OPENPCDET_ROOT and WAYMO_OD_ROOT to compare with "
                                        "OpenPCDet's converter under TensorFlow")
-PROTOS = ["dataset.proto", "label.proto", "protos/map.proto", "protos/vector.proto", "protos/keypoint.proto"]
-UTILS = ["frame_utils.py", "range_image_utils.py", "transform_utils.py"]
 DRIVER = """
 import sys
 from pathlib import Path
@@ -44,31 +41,17 @@ for f in sorted(Path(sys.argv[2]).glob("*.tfrecord")):
 """
 
 
-def _drop_info_with_name_source() -> str:
-    source = (Path(OPENPCDET_ROOT) / "pcdet/utils/common_utils.py").read_text()
-    node = next(n for n in ast.parse(source).body if getattr(n, "name", "") == "drop_info_with_name")
-    return "import numpy as np\n\n" + ast.get_source_segment(source, node) + "\n"
+def _bench():
+    """benchmarks/bench_waymo_convert.py, which builds the oracle tree (protoc'd waymo_open_dataset + waymo_utils)."""
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_waymo_convert.py"
+    spec = importlib.util.spec_from_file_location("bench_waymo_convert", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def _openpcdet_tree(root: Path) -> Path:
-    """A sys.path folder with waymo_open_dataset (protoc-built) and OpenPCDet's waymo_utils."""
-    src, pkg = root / "src", root / "pkg"
-    waymo_src = Path(WAYMO_OD_ROOT) / "src" / "waymo_open_dataset"
-    for name in PROTOS:
-        (src / "waymo_open_dataset" / name).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy(waymo_src / name, src / "waymo_open_dataset" / name)
-    pkg.mkdir()
-    subprocess.run([TF_PYTHON, "-m", "grpc_tools.protoc", "-I", str(src), "--python_out", str(pkg)]
-                   + [str(src / "waymo_open_dataset" / n) for n in PROTOS], check=True)
-    for folder in ("waymo_open_dataset", "waymo_open_dataset/protos", "waymo_open_dataset/utils", "pcdet",
-                   "pcdet/utils", "pcdet/datasets", "pcdet/datasets/waymo"):
-        (pkg / folder).mkdir(parents=True, exist_ok=True)
-        (pkg / folder / "__init__.py").touch()
-    for name in UTILS:
-        shutil.copy(waymo_src / "utils" / name, pkg / "waymo_open_dataset" / "utils" / name)
-    shutil.copy(Path(OPENPCDET_ROOT) / "pcdet/datasets/waymo/waymo_utils.py", pkg / "pcdet/datasets/waymo")
-    (pkg / "pcdet/utils/common_utils.py").write_text(_drop_info_with_name_source())
-    return pkg
+    return _bench().openpcdet_tree(root, TF_PYTHON, Path(OPENPCDET_ROOT), Path(WAYMO_OD_ROOT))
 
 
 def test_raw_conversion_equals_openpcdet_under_tensorflow(tmp_path):
