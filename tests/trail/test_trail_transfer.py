@@ -3,6 +3,7 @@ every backbone key is taken, heads keep their initialisation, Waymo -> KITTI tak
 import copy
 import logging
 
+import numpy as np
 import pytest
 import torch
 from easydict import EasyDict
@@ -127,3 +128,29 @@ def test_pretraining_cfg_backbone_has_the_fine_tuning_shapes(kitti_root, trail_c
     backbone = [k for k in ft if k.startswith(BACKBONE_MODULES)]
     assert backbone
     assert {k: tuple(ft[k].shape) for k in backbone} == {k: tuple(pre[k].shape) for k in backbone if k in pre}
+
+
+@pytest.mark.parametrize("detector", ["second", "pv_rcnn", "pointrcnn"])
+def test_waymo_to_kitti_pretraining_cfgs_align_the_points_and_build_the_kitti_backbone(kitti_root, waymo_root,
+                                                                                        detector):
+    """cfgs/trail_models/<det>_waymo_to_kitti.yaml read Waymo frames with the road moved to KITTI's height
+    (SHIFT_COOR [0, 0, -1.73]) and KITTI's 4 point features, and build every backbone tensor of
+    cfgs/kitti_models/<det>.yaml with its shape (nothing to adapt at the transfer)."""
+    pre_cfg = load_cfg(ROOT_DIR / "cfgs" / "trail_models" / f"{detector}_waymo_to_kitti.yaml")
+    ft_cfg = load_cfg(ROOT_DIR / "cfgs" / "kitti_models" / f"{detector}.yaml")
+    plain_cfg = copy.deepcopy(pre_cfg.DATA_CONFIG)
+    plain_cfg.SHIFT_COOR = [0.0, 0.0, 0.0]
+    pre_data, _ = make_dataset(pre_cfg.DATA_CONFIG, waymo_root, pre_cfg.CLASS_NAMES, training=False)
+    plain_data, _ = make_dataset(plain_cfg, waymo_root, pre_cfg.CLASS_NAMES, training=False)
+    assert type(pre_data).__name__ == "WaymoDataset" and pre_data.point_feature_encoder.num_point_features == 4
+    shifted, plain = pre_data[0]["points"], plain_data[0]["points"]
+    assert shifted.shape[1] == 4
+    on_road = lambda points, height: (np.abs(points[:, 2] - height) < 0.15).mean()  # noqa: E731
+    assert on_road(plain, 0.0) > 0.3 and on_road(plain, -1.73) < 0.01  # Waymo's road at z = 0 ...
+    assert on_road(shifted, -1.73) > 0.3  # ... moved to KITTI's -1.73
+    ft_data, _ = make_dataset(ft_cfg.DATA_CONFIG, kitti_root, ft_cfg.CLASS_NAMES, training=False)
+    pre = build_network(pre_cfg.MODEL, len(pre_cfg.CLASS_NAMES), pre_data).state_dict()
+    ft = build_network(ft_cfg.MODEL, len(ft_cfg.CLASS_NAMES), ft_data).state_dict()
+    backbone = [k for k in ft if k.startswith(BACKBONE_MODULES)]
+    assert backbone and all(k in pre for k in backbone)
+    assert {k: tuple(ft[k].shape) for k in backbone} == {k: tuple(pre[k].shape) for k in backbone}
