@@ -496,7 +496,7 @@ class Benchmark:
               f"Machine: {_machine()}  ",
               f"Wall time: {wall / 60:.1f} min over all invocations into this results folder (this invocation: "
               f"{this_wall / 60:.1f} min)  ",
-              f"Sizes: {self.sizes.waymo_frames} Waymo-format frames for pre-training "
+              f"Sizes: {self._pretrain_set_text()} for pre-training "
               f"({self.sizes.pretrain_epochs} epochs), {self.sizes.kitti_frames} KITTI-format frames (half train, "
               f"half val) for fine-tuning ({self._schedule_text()}), batch {self.sizes.batch}; seeds "
               f"{list(self.args.seeds)}. Metric: moderate mAP, 3D AP R40 over {', '.join(CLASSES)} on the val half, "
@@ -548,6 +548,14 @@ class Benchmark:
         before = before or "# Benchmarks (appended by the long benchmark scripts)\n\n"
         _atomic_write(bench_md, before + text + "\n")  # a kill mid-write leaves the old file, not half a report
         print(f"[label_efficiency] appended to {bench_md}", flush=True)
+
+    def _pretrain_set_text(self) -> str:
+        """The unlabelled set and the views, as the report states them."""
+        views = f"{self.args.views} views (`--views {self.args.views}`)"
+        if self.args.pretrain_data == "waymo":
+            return f"{self.sizes.waymo_frames} Waymo-format frames (`--align {self.args.align}`), {views},"
+        return (f"{self.sizes.waymo_frames} unlabelled KITTI-format frames of simulator seed {UNLABELED_KITTI_SEED} "
+                f"(in-domain, `--pretrain_data kitti`), {views},")
 
     def _schedule_text(self) -> str:
         if self.sizes.finetune_iters is None:

@@ -140,6 +140,10 @@ def test_run_reports_mean_and_std_over_seeds(tmp_path, monkeypatch, jobs):
     assert "| TraIL-Det (k=7) − Scratch | +5.00 ± 0.00 (n=2, above in 2/2) | " \
            "+5.00 ± 0.00 (n=2, above in 2/2) |" in text
     assert "100 optimiser steps at every label ratio, i.e. epochs 20%: 25, 100%: 5" in text
+    assert "Sizes: 200 Waymo-format frames (`--align shift`), paper views (`--views paper`), for pre-training" in text
+    in_domain = le.Benchmark(le.parse_args(["--out", str(tmp_path / "le2"), "--pretrain_data", "kitti", "--views",
+                                            "translate"]))
+    assert in_domain._pretrain_set_text().startswith("200 unlabelled KITTI-format frames of simulator seed 7")
     assert (bench.out / "label_efficiency_second.png").stat().st_size > 1000
     assert json.loads((bench.out / "results.json").read_text())["second"]["trail"]["1"] == {"0": 15.0, "2": 17.0}
     assert text in md.read_text() and md.read_text().startswith("# Benchmarks")
