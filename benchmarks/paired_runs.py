@@ -115,7 +115,7 @@ def plot(results: Dict[str, Dict[int, Dict[str, float]]], seeds: Sequence[int], 
         ax.set_xticks(range(len(labels)))
         ax.set_xticklabels([textwrap.fill(label, 14, break_long_words=False) for label in labels], fontsize=7)
         ax.set_ylabel("moderate mAP, 3D R40 (%)")
-        ax.set_title(title, fontsize=9)
+        ax.set_title(textwrap.fill(title, 75), fontsize=9)
         ax.grid(alpha=0.3, axis="y")
         fig.tight_layout()
         path.parent.mkdir(parents=True, exist_ok=True)
