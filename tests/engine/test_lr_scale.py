@@ -81,6 +81,19 @@ def test_factor_zero_freezes_under_decoupled_weight_decay_and_factor_one_trains(
     assert all(not torch.equal(v, trained[k]) for k, v in net.backbone_2d.named_parameters())
 
 
+def _five_steps(net: "Detector", optimizer, optim_cfg, after_backward=None) -> None:
+    """Five one-cycle steps on the same random batches (seed 1); `after_backward()` runs before each step."""
+    scheduler, _ = build_scheduler(optimizer, 5, 1, -1, optim_cfg)
+    torch.manual_seed(1)
+    for step in range(5):
+        scheduler.step(step)
+        optimizer.zero_grad()
+        net(torch.randn(2, 3, 6, 6)).pow(2).sum().backward()
+        if after_backward is not None:
+            after_backward()
+        optimizer.step()
+
+
 def _train_five_steps(freeze: bool) -> Detector:
     torch.manual_seed(0)
     net = Detector()
@@ -88,16 +101,12 @@ def _train_five_steps(freeze: bool) -> Detector:
     optimizer = build_optimizer(net, optim_cfg)
     if freeze:
         assert freeze_zero_scaled(optimizer) == 7  # conv w, BN w / b; conv w / b, BN w / b
-    scheduler, _ = build_scheduler(optimizer, 5, 1, -1, optim_cfg)
-    torch.manual_seed(1)
-    for step in range(5):
-        scheduler.step(step)
-        optimizer.zero_grad()
-        net(torch.randn(2, 3, 6, 6)).pow(2).sum().backward()
-        if freeze:
-            assert all(p.grad is None for p in [*net.backbone_3d.parameters(), *net.backbone_2d.parameters()])
-            assert net.dense_head.weight.grad is not None
-        optimizer.step()
+
+    def no_backbone_grads():
+        assert all(p.grad is None for p in [*net.backbone_3d.parameters(), *net.backbone_2d.parameters()])
+        assert net.dense_head.weight.grad is not None
+
+    _five_steps(net, optimizer, optim_cfg, no_backbone_grads if freeze else None)
     return net
 
 
@@ -125,13 +134,7 @@ def test_a_lower_factor_moves_the_weights_less():
         start = net.backbone_3d[0].weight.detach().clone()
         optim_cfg = onecycle_cfg(backbone_3d=factor)
         optimizer = build_optimizer(net, optim_cfg)
-        scheduler, _ = build_scheduler(optimizer, 5, 1, -1, optim_cfg)
-        torch.manual_seed(1)
-        for step in range(5):
-            scheduler.step(step)
-            optimizer.zero_grad()
-            net(torch.randn(2, 3, 6, 6)).pow(2).sum().backward()
-            optimizer.step()
+        _five_steps(net, optimizer, optim_cfg)
         runs[factor] = (net.backbone_3d[0].weight.detach() - start).abs().sum().item()
     assert 0 < runs[0.1] < 0.5 * runs[1.0]
 
