@@ -15,7 +15,6 @@ round differently from numpy's in the last bit).
 import importlib.util
 import os
 import pickle
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -31,16 +30,6 @@ TF_PYTHON, OPENPCDET_ROOT, WAYMO_OD_ROOT = (os.environ.get(k, "") for k in ("WAY
 pytestmark = pytest.mark.skipif(not (TF_PYTHON and OPENPCDET_ROOT and WAYMO_OD_ROOT),
                                 reason="set WAYMO_TF_PYTHON, OPENPCDET_ROOT and WAYMO_OD_ROOT to compare with "
                                        "OpenPCDet's converter under TensorFlow")
-DRIVER = """
-import sys
-from pathlib import Path
-sys.path.insert(0, sys.argv[1])
-from pcdet.datasets.waymo import waymo_utils
-for f in sorted(Path(sys.argv[2]).glob("*.tfrecord")):
-    waymo_utils.process_single_sequence(f, Path(sys.argv[3]), sampled_interval=1, has_label=True)
-"""
-
-
 def _bench():
     """benchmarks/bench_waymo_convert.py, which builds the oracle tree (protoc'd waymo_open_dataset + waymo_utils)."""
     path = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_waymo_convert.py"
@@ -50,19 +39,14 @@ def _bench():
     return module
 
 
-def _openpcdet_tree(root: Path) -> Path:
-    return _bench().openpcdet_tree(root, TF_PYTHON, Path(OPENPCDET_ROOT), Path(WAYMO_OD_ROOT))
-
-
 def test_raw_conversion_equals_openpcdet_under_tensorflow(tmp_path):
     waymo_raw_writer.write_dataset(tmp_path / "data", 4, seed=11, frames_per_sequence=2, azimuth_steps=512,
                                    log=lambda *_: None)
     raw = tmp_path / "data" / "raw_data"
     ours, theirs = tmp_path / "ours", tmp_path / "theirs"
     convert.convert_raw_data(raw, ours, [p.stem for p in raw.glob("*.tfrecord")], progress=False)
-    env = dict(os.environ, CUDA_VISIBLE_DEVICES="-1", TF_CPP_MIN_LOG_LEVEL="2", OMP_NUM_THREADS="1")
-    subprocess.run([TF_PYTHON, "-c", DRIVER, str(_openpcdet_tree(tmp_path / "oracle")), str(raw), str(theirs)],
-                   check=True, env=env, stdout=subprocess.DEVNULL)
+    paths = {"WAYMO_TF_PYTHON": TF_PYTHON, "OPENPCDET_ROOT": OPENPCDET_ROOT, "WAYMO_OD_ROOT": WAYMO_OD_ROOT}
+    assert _bench().run_openpcdet(raw, theirs, tmp_path / "oracle", paths)["frames"] == 4
     sequences = sorted(p.name for p in theirs.iterdir())
     assert sequences == sorted(p.name for p in ours.iterdir()) and len(sequences) == 2
     for seq in sequences:
