@@ -25,7 +25,7 @@ setup(
         "pyyaml>=5.4",
         "scipy>=1.9",
         "scikit-learn>=1.1",
-        "tqdm>=4.60",
+        "tqdm>=4.66",  # TQDM_DISABLE (the quickstart hides its parallel runs' bars)
         "matplotlib>=3.5",
         "pillow>=8.0",  # PNG images of the simulator (also a dependency of matplotlib)
         "protobuf>=3.20",  # Waymo's raw segment files (pcdet_trail/datasets/waymo/raw/protos.py)

@@ -54,6 +54,10 @@ def train_parser() -> argparse.ArgumentParser:
     parser.add_argument("--epochs", type=int, default=None, required=False, help="number of epochs to train for")
     parser.add_argument("--sync_bn", action="store_true", default=False, help="whether to use sync bn")
     parser.add_argument("--fix_random_seed", action="store_true", default=False, help="")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="seed python, numpy and torch with SEED (+ rank) before the model is built (a "
+                             "pcdet_trail extension: --fix_random_seed's 666 for a seed of your choice; the "
+                             "label-efficiency driver's per-seed runs are `--seed N`)")
     parser.add_argument("--ckpt_save_interval", type=int, default=1, help="number of training epochs")
     parser.add_argument("--max_ckpt_save_num", type=int, default=30, help="max number of saved checkpoint")
     parser.add_argument("--merge_all_iters_to_one_epoch", action="store_true", default=False, help="")

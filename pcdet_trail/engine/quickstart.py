@@ -1,23 +1,29 @@
 """The quickstart's stages (scripts/quickstart.sh runs the set-up, then this): the paper's label-efficiency idea
 end to end on the built-in simulator, in minutes on a CPU.
 
-1. simulate a KITTI-format data set (`python -m pcdet_trail.datasets.synthetic`, infos + GT database);
-2. pre-train SECOND's backbone with TraIL-Det (TrailPretrain, `cfgs/trail_models/...`) on the training frames
-   without their labels (`DATA_CONFIG.UNLABELED True`);
-3. fine-tune SECOND (`cfgs/kitti_models/second_tiny.yaml`) on `LABEL_RATIO` of the labelled training frames,
-   from scratch and 4. from the pre-trained checkpoint (`--pretrained_model`), same seed, same schedule; each run
-   is evaluated on the val split by `scripts/train.py` (KITTI evaluator, R11 and R40);
-5. print one table shaped like the paper's Table 1 (Car / Pedestrian / Cyclist easy / moderate / hard 3D AP at
-   R40, moderate mAP, TraIL-Det - scratch), write it to `<out>/quickstart_table.md` and `results.json`, and
-   save PNGs under `<out>/vis/`: bird's-eye views of both models against the ground truth, the pre-training and
-   fine-tuning loss curves and AP bars, and an interactive 3D page (HTML) of the first val frame per model.
+1. simulate a KITTI-format data set (`python -m pcdet_trail.datasets.synthetic`, infos + GT database): 80
+   frames of seed 0, the label-efficiency benchmark's fine-tuning set;
+2. the pre-trained backbone: the model zoo entry `model_zoo/second_tiny_trail_sim_kitti.pth.xz` (TraIL-Det
+   pre-training of SECOND-tiny's backbone on 100 unlabelled frames of another simulator seed, made by the command
+   in its card `model_zoo/second_tiny_trail_sim_kitti.json`, checked against the card's sha256), or with
+   `--pretrain` that pre-training here (`cfgs/trail_models/second_tiny_kitti.yaml`; ~8 more minutes);
+3. fine-tune SECOND (`cfgs/kitti_models/second_tiny.yaml`) on `LABEL_RATIO` of the labelled training frames
+   twice, from scratch and from the pre-trained backbone (`--pretrained_model`), same seed (`train.py --seed`),
+   same 400 steps; both at once, one core each, as benchmarks/label_efficiency.py runs them, so that with the
+   defaults the two runs are that benchmark's runs of the seed; each is evaluated on the val split
+   (KITTI evaluator, R11 and R40);
+4. print one table shaped like the paper's Table 1 (Car / Pedestrian / Cyclist easy / moderate / hard 3D AP at
+   R40, moderate mAP, TraIL-Det - scratch) and the benchmark's figures for these settings (from the card), write
+   the table to `<out>/quickstart_table.md` and `results.json`, and save PNGs under `<out>/vis/`: bird's-eye
+   views of both models against the ground truth, the fine-tuning (and with `--pretrain` the pre-training) loss
+   curves and AP bars, and an interactive 3D page (HTML) of the first val frame per model.
 
 Every step is the command line a user would type (printed before it runs). Before each stage a line shows the
 stage, the time spent and an estimate of the time left: per-stage costs (iterations x seconds per iteration on
 2 idle cores) rescaled by how fast the finished stages actually ran on this machine. The stages run with
-`PCDET_TRAIL_CONSOLE_LEVEL=WARNING` (unless set): the console shows their progress bars, warnings and errors, each
-run's `log_train_*.txt` keeps everything (cfg dump, per-iteration and checkpoint lines); a failed run's log tail
-is printed.
+`PCDET_TRAIL_CONSOLE_LEVEL=WARNING` (unless set): the console shows one progress bar per stage, warnings and
+errors; each run's `log_train_*.txt` keeps everything (cfg dump, per-iteration and checkpoint lines); a failed
+run's log tail is printed.
 
     python -m pcdet_trail.engine.quickstart --data data/quickstart_kitti --out output/quickstart
 """
@@ -27,6 +33,7 @@ import argparse
 import json
 import math
 import os
+import re
 import shlex
 import subprocess
 import sys
@@ -49,7 +56,11 @@ DIFFICULTIES = ("easy", "moderate", "hard")
 # Seconds on 2 idle cores, used until a stage has run: ~1 s per SECOND-tiny fine-tuning iteration at batch 2
 # (the README's measurement); a TrailPretrain iteration (2 scenes, 4 views) measured 0.8x its CPU time.
 SEC_PER_FRAME_SIM = 0.8
-SEC_PER_ITER = {"pretrain": 1.0, "finetune": 1.0}
+SEC_PER_ITER = {"pretrain": 1.0, "finetune": 1.0, "finetune_parallel": 1.35}  # parallel: two runs, a core each
+ZOO_CKPT = "model_zoo/second_tiny_trail_sim_kitti.pth.xz"  # its card: model_zoo/second_tiny_trail_sim_kitti.json
+PRETRAIN_SEED = 0  # torch / numpy seed of the pre-training (the model zoo entry's)
+UNLABELED_SEED = 7  # simulator seed of the unlabelled pre-training set (the model zoo entry's; fine-tuning set: 0)
+ACC_ITER = re.compile(r"acc_iter=(\d+)")
 SEC_PER_EVAL_FRAME = 0.6
 SEC_PER_START = 8.0  # python start-up, imports, model build
 PRIOR_S = 120.0  # weight of the static estimates when rescaling them by the measured speed
@@ -100,6 +111,53 @@ def _run(cmd: List[str], what: str, log_dir: Optional[Path] = None) -> None:
             _print_log_tail(log)
         raise QuickstartError(f"{what} failed (exit status {proc.returncode})"
                               + (f"; full log {log}" if log is not None else "") + f"; command: {command}")
+
+
+def _stamped(root: Path, stamp: str) -> bool:
+    """Whether `root` holds a finished simulation made with `stamp` (frames and seed)."""
+    marker = root / ".quickstart_stamp"
+    return marker.is_file() and marker.read_text().strip() == stamp
+
+
+def _iters_done(log_dir: Path, since: float) -> int:
+    """The training iteration a run's newest log file last reported (`acc_iter=N`), 0 before the first line."""
+    log = _newest_log(log_dir, since) if log_dir.is_dir() else None
+    found = ACC_ITER.findall(log.read_text(errors="replace")) if log is not None else []
+    return int(found[-1]) if found else 0
+
+
+def _run_parallel(jobs: Dict[str, Tuple[List, Path]], iters_each: int, poll_s: float = 1.0) -> None:
+    """Run the training commands `{what: (cmd, run_dir)}` at once, one thread each, under one progress bar fed
+    by their log files (their own bars are off); a failed one stops the others and prints its log tail."""
+    import tqdm
+
+    start = time.time() - 1.0
+    procs = {}
+    for what, (cmd, run_dir) in jobs.items():
+        print("$ " + " ".join(shlex.quote(str(c)) for c in cmd), flush=True)
+        env = {**child_env(), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "TQDM_DISABLE": "1"}
+        procs[what] = (subprocess.Popen([str(c) for c in cmd], cwd=str(REPO), env=env), run_dir)
+    failed = None
+    with tqdm.tqdm(total=iters_each * len(jobs), desc=f"train x{len(jobs)}", dynamic_ncols=True) as bar:
+        while failed is None and any(p.poll() is None for p, _ in procs.values()):
+            time.sleep(poll_s)
+            bar.update(sum(min(iters_each, _iters_done(d, start)) for _, d in procs.values()) - bar.n)
+            failed = next((w for w, (p, _) in procs.items() if p.poll() not in (None, 0)), None)
+        failed = failed or next((w for w, (p, _) in procs.items() if p.returncode != 0), None)
+        if failed is None:
+            bar.update(bar.total - bar.n)
+    if failed is not None:
+        for proc, _ in procs.values():
+            if proc.poll() is None:
+                proc.terminate()
+                proc.wait()
+        proc, run_dir = procs[failed]
+        log = _newest_log(run_dir, start) if run_dir.is_dir() else None
+        if log is not None:
+            _print_log_tail(log)
+        raise QuickstartError(f"{failed} failed (exit status {proc.returncode})"
+                              + (f"; full log {log}" if log is not None else "") + "; command: "
+                              + " ".join(shlex.quote(str(c)) for c in jobs[failed][0]))
 
 
 def _fmt(seconds: float) -> str:
@@ -200,78 +258,137 @@ class Quickstart:
         n_train = max(1, args.frames // 2)  # the simulator splits the labelled frames half train, half val
         self.n_train, self.n_val = n_train, max(1, args.frames - n_train)
         self.n_labelled = min(n_train, max(1, int(round(args.label_ratio * n_train))))
+        self.finetune_epochs = args.finetune_epochs or max(1, math.ceil(
+            args.finetune_iters / _train_iters(self.n_labelled, args.batch, 1)))
         self.runs = {"scratch": self.out / "finetune_scratch", "trail": self.out / "finetune_trail"}
         self.pre_dir = self.out / "pretrain"
+        self.unlabeled = Path(f"{self.data}_unlabeled")  # --pretrain: the pre-training set (labels unused)
+        self.parallel = args.jobs >= 2 and (os.cpu_count() or 1) >= 2
+
+    def pretrained_ckpt(self) -> Path:
+        if self.args.pretrain:
+            return _last_ckpt(self.pre_dir, self.args.pretrain_epochs)
+        return Path(self.args.pretrained_ckpt).resolve() if Path(self.args.pretrained_ckpt).is_absolute() \
+            else (REPO / self.args.pretrained_ckpt if (REPO / self.args.pretrained_ckpt).is_file()
+                  else Path(self.args.pretrained_ckpt).resolve())
 
     # -- stages
     def stages(self) -> List[Stage]:
         a = self.args
-        ft_cost = (SEC_PER_START + SEC_PER_ITER["finetune"] * _train_iters(self.n_labelled, a.batch, a.finetune_epochs)
-                   + SEC_PER_EVAL_FRAME * self.n_val)
+        iters = _train_iters(self.n_labelled, a.batch, self.finetune_epochs)
+        per_iter = SEC_PER_ITER["finetune_parallel"] if self.parallel else 2 * SEC_PER_ITER["finetune"]
+        ft_cost = SEC_PER_START + per_iter * iters + 2 * SEC_PER_EVAL_FRAME * self.n_val
         stamp = f"frames={a.frames} seed={a.seed}"
+        how = "at once, one core each" if self.parallel else "one after the other"
         return [
             Stage("simulate", f"simulating {a.frames} KITTI-format frames (+ infos, GT database) into {self.data}",
                   SEC_PER_START + SEC_PER_FRAME_SIM * a.frames * 1.1, self.simulate,
-                  lambda: (self.data / "kitti_infos_val.pkl").is_file()
-                  and (self.data / ".quickstart_stamp").is_file()
-                  and (self.data / ".quickstart_stamp").read_text().strip() == stamp),
-            Stage("pretrain", f"pre-training SECOND's backbone with TraIL-Det on the {self.n_train} training frames, "
-                              f"labels unused ({a.pretrain_epochs} epochs)",
-                  SEC_PER_START + SEC_PER_ITER["pretrain"] * _train_iters(self.n_train, a.batch, a.pretrain_epochs),
-                  self.pretrain, lambda: _last_ckpt(self.pre_dir, a.pretrain_epochs).is_file()),
-            Stage("scratch", f"fine-tuning SECOND from scratch on {a.label_ratio:.0%} of the labels "
-                             f"({self.n_labelled} of {self.n_train} frames, {a.finetune_epochs} epochs), then evaluating",
-                  ft_cost, lambda: self.finetune("scratch"),
-                  lambda: (_result_dir(self.runs["scratch"], a.finetune_epochs) / "result.txt").is_file()),
-            Stage("trail", f"fine-tuning SECOND from the TraIL-Det checkpoint on the same "
-                           f"{self.n_labelled} frames, same seed and schedule, then evaluating",
-                  ft_cost, lambda: self.finetune("trail"),
-                  lambda: (_result_dir(self.runs["trail"], a.finetune_epochs) / "result.txt").is_file()),
+                  lambda: _stamped(self.data, stamp) and (self.data / "kitti_infos_val.pkl").is_file()),
+            self._backbone_stage(),
+            Stage("finetune", f"fine-tuning SECOND on {a.label_ratio:.0%} of the labels ({self.n_labelled} of "
+                              f"{self.n_train} frames, {iters} steps) twice, {how}: from scratch and from the "
+                              f"TraIL-Det backbone, same seed; then evaluating both on the {self.n_val} val frames",
+                  ft_cost, self.finetune_both,
+                  lambda: all((_result_dir(r, self.finetune_epochs) / "result.txt").is_file()
+                              for r in self.runs.values())),
             Stage("report", "comparing the two fine-tunings (Table 1 of the paper) and saving the PNGs",
                   SEC_PER_START + 4.0 * a.vis_frames + 6.0, self.report),
         ]
 
+    def _backbone_stage(self) -> Stage:
+        a = self.args
+        if a.pretrain:
+            n_pre = max(1, a.pretrain_frames // 2)  # the train half of the unlabelled set
+            cost = (2 * SEC_PER_START + SEC_PER_FRAME_SIM * a.pretrain_frames
+                    + SEC_PER_ITER["pretrain"] * _train_iters(n_pre, a.batch, a.pretrain_epochs))
+            return Stage("pretrain", f"pre-training SECOND's backbone with TraIL-Det on {n_pre} unlabelled frames "
+                                     f"(simulator seed {a.pretrain_seed}, labels unused; {a.pretrain_epochs} "
+                                     f"epochs)", cost, self.pretrain, lambda: self.pretrained_ckpt().is_file())
+        return Stage("backbone", f"the pre-trained backbone: {a.pretrained_ckpt} (no pre-training here; "
+                                 f"QUICKSTART_PRETRAIN=1 runs it)", 1.0, self.check_backbone)
+
     def simulate(self) -> None:
+        self._simulate(self.data, self.args.frames, self.args.seed, labelled=True)
+
+    def _simulate(self, root: Path, frames: int, seed: int, labelled: bool) -> None:
         import shutil
 
-        if self.data.exists():
-            if any(self.data.iterdir()) and not (self.data / ".quickstart_stamp").is_file():
-                raise QuickstartError(f"--data {self.data}: the folder exists and is not a quickstart data set "
+        if root.exists():
+            if any(root.iterdir()) and not (root / ".quickstart_stamp").is_file():
+                raise QuickstartError(f"--data {root}: the folder exists and is not a quickstart data set "
                                       f"(no .quickstart_stamp); refusing to overwrite it, pick another folder")
-            shutil.rmtree(self.data)
-        self.data.mkdir(parents=True)
-        (self.data / ".quickstart_stamp").write_text("incomplete\n")  # a killed simulation may be overwritten
-        _run([self.py, "-m", "pcdet_trail.datasets.synthetic", "--out", self.data, "--format", "kitti",
-              "--frames", self.args.frames, "--seed", self.args.seed, "--create_infos"], "simulating the data set")
-        (self.data / ".quickstart_stamp").write_text(f"frames={self.args.frames} seed={self.args.seed}\n")
+            shutil.rmtree(root)
+        root.mkdir(parents=True)
+        (root / ".quickstart_stamp").write_text("incomplete\n")  # a killed simulation may be overwritten
+        _run([self.py, "-m", "pcdet_trail.datasets.synthetic", "--out", root, "--format", "kitti",
+              "--frames", frames, "--seed", seed, *(["--create_infos"] if labelled else [])],
+             "simulating the data set")
+        (root / ".quickstart_stamp").write_text(f"frames={frames} seed={seed}\n")
 
-    def _train_cmd(self, cfg_file: str, out_dir: Path, epochs: int, extra_set: Sequence[str],
-                   extra_args: Sequence[str] = ()) -> List[str]:
+    def _train_cmd(self, cfg_file: str, out_dir: Path, epochs: int, extra_set: Sequence[str], data: Path,
+                   seed: int, extra_args: Sequence[str] = ()) -> List[str]:
         a = self.args
         return [self.py, "scripts/train.py", "--cfg_file", cfg_file, "--output_dir", out_dir, "--epochs", epochs,
-                "--batch_size", a.batch, "--workers", a.workers, "--fix_random_seed",
+                "--batch_size", a.batch, "--workers", a.workers, "--seed", seed,
                 "--logger_iter_interval", a.log_interval, "--max_ckpt_save_num", 1, *extra_args,
-                "--set", "DATA_CONFIG.DATA_PATH", self.data, *extra_set]
+                "--set", "DATA_CONFIG.DATA_PATH", data, *extra_set]
 
     def pretrain(self) -> None:
-        cfg_file = self.args.pretrain_cfg
+        a = self.args
+        cfg_file = a.pretrain_cfg
         if not (REPO / cfg_file).is_file() and not Path(cfg_file).is_file():
             raise QuickstartError(f"pre-training cfg {cfg_file} not found: TraIL-Det pre-training (TrailPretrain, "
                                   f"cfgs/trail_models/) is not in this checkout; nothing to fine-tune from")
-        _run(self._train_cmd(cfg_file, self.pre_dir, self.args.pretrain_epochs, ["DATA_CONFIG.UNLABELED", "True"]),
-             "TraIL-Det pre-training", self.pre_dir)
+        stamp = f"frames={a.pretrain_frames} seed={a.pretrain_seed}"
+        if not _stamped(self.unlabeled, stamp):
+            self._simulate(self.unlabeled, a.pretrain_frames, a.pretrain_seed, labelled=False)
+        _run(self._train_cmd(cfg_file, self.pre_dir, a.pretrain_epochs, ["DATA_CONFIG.UNLABELED", "True"],
+                             self.unlabeled, PRETRAIN_SEED), "TraIL-Det pre-training", self.pre_dir)
 
-    def finetune(self, which: str) -> None:
+    def check_backbone(self) -> None:
+        """The model zoo checkpoint is the file its card describes (sha256); its card's facts are printed."""
+        from pcdet_trail.tools.export_pretrained import card_path, verify
+
+        ckpt = self.pretrained_ckpt()
+        if not ckpt.is_file():
+            raise QuickstartError(f"pre-trained checkpoint {ckpt} missing (--pretrained_ckpt); QUICKSTART_PRETRAIN=1 "
+                                  f"pre-trains one here instead")
+        if not card_path(ckpt).is_file():
+            print(f"{ckpt}: no model-zoo card beside it; used as given", flush=True)
+            return
+        try:
+            card = verify(ckpt)
+        except PcdetTrailError as err:
+            raise QuickstartError(str(err)) from None
+        print(f"{ckpt.name}: sha256 {card['sha256'][:12]}... as its card {card_path(ckpt).name} says; "
+              f"{card['parameters']:,} parameters of {', '.join(card['modules'])}", flush=True)
+        for line in card.get("summary", []):
+            print(f"  {line}", flush=True)
+
+    def finetune_cmd(self, which: str) -> List[str]:
         a = self.args
-        extra = []
+        extra: List = []
         if which == "trail":
-            ckpt = _last_ckpt(self.pre_dir, a.pretrain_epochs)
+            ckpt = self.pretrained_ckpt()
             if not ckpt.is_file():
                 raise QuickstartError(f"pre-trained checkpoint {ckpt} missing: run the pre-training stage first")
             extra = ["--pretrained_model", ckpt]
-        _run(self._train_cmd(FINETUNE_CFG, self.runs[which], a.finetune_epochs,
-                             ["DATA_CONFIG.LABEL_RATIO", a.label_ratio, "DATA_CONFIG.LABEL_RATIO_SEED", a.seed], extra),
-             f"fine-tuning ({which})", self.runs[which])
+        return self._train_cmd(FINETUNE_CFG, self.runs[which], self.finetune_epochs,
+                               ["DATA_CONFIG.LABEL_RATIO", a.label_ratio, "DATA_CONFIG.LABEL_RATIO_SEED", a.seed],
+                               self.data, a.seed, extra)
+
+    def finetune(self, which: str) -> None:
+        _run(self.finetune_cmd(which), f"fine-tuning ({which})", self.runs[which])
+
+    def finetune_both(self) -> None:
+        todo = [w for w, r in self.runs.items()
+                if not (_result_dir(r, self.finetune_epochs) / "result.txt").is_file()]
+        if not self.parallel:
+            for which in todo:
+                self.finetune(which)
+            return
+        total = _train_iters(self.n_labelled, self.args.batch, self.finetune_epochs)
+        _run_parallel({f"fine-tuning ({w})": (self.finetune_cmd(w), self.runs[w]) for w in todo}, total)
 
     # -- report
     def report(self) -> None:
@@ -279,23 +396,54 @@ class Quickstart:
         names = {"scratch": "Scratch", "trail": "TraIL-Det (ours)"}
         tables, annos = {}, {}
         for key, run_dir in self.runs.items():
-            result_dir = _result_dir(run_dir, a.finetune_epochs)
+            result_dir = _result_dir(run_dir, self.finetune_epochs)
             if not (result_dir / "result.txt").is_file():
                 raise QuickstartError(f"{result_dir / 'result.txt'} missing: the {key} fine-tuning did not finish")
             tables[names[key]] = ap_table((result_dir / "result.txt").read_text())
             annos[names[key]] = load_pickle(result_dir / "result.pkl", list, what="result file")
         caption = (f"SECOND (second_tiny) fine-tuned on {a.label_ratio:.0%} of the labels ({self.n_labelled} of "
-                   f"{self.n_train} simulated KITTI frames, {a.finetune_epochs} epochs), 3D AP at R40 on the "
-                   f"{self.n_val} val frames; TraIL-Det pre-trained {a.pretrain_epochs} epochs on the "
-                   f"{self.n_train} training frames without labels; seed {a.seed}.")
+                   f"{self.n_train} simulated KITTI frames, {_train_iters(self.n_labelled, a.batch, self.finetune_epochs)}"
+                   f" steps), 3D AP at R40 on the {self.n_val} val frames; {self._backbone_text()}; seed {a.seed}.")
         text = format_table1(tables, caption, diff_row=("TraIL-Det - Scratch", names["trail"], names["scratch"]))
         print("\n" + text + "\n", flush=True)
         (self.out / "quickstart_table.md").write_text(text + "\n")
         summary = {name: {"moderate_mAP_R40": moderate_mean(t), "AP_R40": {f"{c}/{d}": v for (c, d), v in t.items()}}
                    for name, t in tables.items()}
         (self.out / "results.json").write_text(json.dumps(summary, indent=2))
+        for line in self.benchmark_lines():
+            print(line, flush=True)
         for path in self.save_pngs(tables, annos, names):
             print(f"saved {path}")
+
+    def _backbone_text(self) -> str:
+        a = self.args
+        if a.pretrain:
+            return (f"TraIL-Det pre-trained here {a.pretrain_epochs} epochs on {max(1, a.pretrain_frames // 2)} "
+                    f"unlabelled frames (simulator seed {a.pretrain_seed})")
+        return f"TraIL-Det backbone: {Path(a.pretrained_ckpt).name}"
+
+    def benchmark_lines(self) -> List[str]:
+        """Where this run sits among the benchmark's seeds, when it is one of them: the zoo checkpoint fine-tuned
+        with the card's fine-tuning settings (the same runs as benchmarks/label_efficiency.py's, seed for seed)."""
+        from pcdet_trail.tools.export_pretrained import card_path
+
+        a = self.args
+        card_file = card_path(self.pretrained_ckpt())
+        if a.pretrain or not card_file.is_file():
+            return []
+        bench = json.loads(card_file.read_text()).get("benchmark")
+        mine = {"frames": a.frames, "label_ratio": a.label_ratio, "batch": a.batch,
+                "steps": _train_iters(self.n_labelled, a.batch, self.finetune_epochs)}
+        if not bench or any(bench["finetune"].get(k) != v for k, v in mine.items()):
+            return []
+        runs = bench["per_seed"].get(str(a.seed))
+        lines = [f"The benchmark ({bench['where']}) ran these settings on seeds {', '.join(bench['per_seed'])}: "
+                 f"TraIL-Det - scratch {bench['gain']}."]
+        if runs is not None:
+            lines.append(f"Its seed {a.seed}: scratch {runs['scratch']:.2f}, TraIL-Det {runs['trail']:.2f} moderate "
+                         f"mAP (this run's figures equal them on a CPU of that kind at one thread per run; other "
+                         f"CPUs round differently)")
+        return lines
 
     def save_pngs(self, tables: Dict, annos: Dict, names: Dict[str, str]) -> List[Path]:
         from pcdet_trail.engine.tb_logger import read_scalars
@@ -304,10 +452,11 @@ class Quickstart:
         vis = self.out / "vis"
         paths = [save_ap_bars(vis / "ap_bars.png", tables, CLASSES,
                               title=f"3D AP (R40), {self.args.label_ratio:.0%} labels: scratch vs TraIL-Det")]
-        pre = read_scalars(self.pre_dir / "tensorboard")
-        pre_tags = ["train/loss", "train/loss_ipd", "train/loss_ics"]  # total = alpha IPD + beta ICS (D&S terms)
-        paths.append(save_loss_curve(vis / "loss_pretrain.png", pre, tags=pre_tags,
-                                     title="TraIL-Det pre-training loss (no labels)"))
+        if self.args.pretrain:  # the model zoo entry's curves are the benchmark's (BENCHMARKS.md)
+            pre = read_scalars(self.pre_dir / "tensorboard")
+            pre_tags = ["train/loss", "train/loss_ipd", "train/loss_ics"]  # total = alpha IPD + beta ICS (D&S)
+            paths.append(save_loss_curve(vis / "loss_pretrain.png", pre, tags=pre_tags,
+                                         title="TraIL-Det pre-training loss (no labels)"))
         ft = {}
         for key, run_dir in self.runs.items():
             for tag, values in read_scalars(run_dir / "tensorboard").items():
@@ -356,24 +505,36 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description="TraIL-Det end to end on simulated KITTI data (scripts/quickstart.sh)")
     p.add_argument("--data", default="data/quickstart_kitti", help="where the simulated data set goes")
     p.add_argument("--out", default="output/quickstart", help="the experiment folder (runs, table, vis/)")
-    p.add_argument("--frames", type=int, default=40, help="labelled frames simulated (half train, half val)")
-    p.add_argument("--seed", type=int, default=0, help="simulator seed and label-subset seed")
+    p.add_argument("--frames", type=int, default=80, help="labelled frames simulated (half train, half val)")
+    p.add_argument("--seed", type=int, default=0, help="simulator, label-subset and fine-tuning seed")
     p.add_argument("--label_ratio", type=float, default=0.2, help="fraction of the training labels fine-tuned on")
-    p.add_argument("--pretrain_epochs", type=int, default=16, help="over all training frames (160 iterations)")
-    p.add_argument("--finetune_epochs", type=int, default=100, help="over the labelled frames (200 iterations)")
+    p.add_argument("--finetune_iters", type=int, default=400, help="optimiser steps of each fine-tuning")
+    p.add_argument("--finetune_epochs", type=int, default=None, help="epochs instead of --finetune_iters")
+    p.add_argument("--pretrained_ckpt", default=ZOO_CKPT,
+                   help="the TraIL-Det backbone fine-tuned from (default: the model zoo entry, checked against "
+                        "its card)")
+    p.add_argument("--pretrain", action="store_true",
+                   help="pre-train the backbone here instead (the zoo entry's recipe: --pretrain_frames frames "
+                        "of simulator seed --pretrain_seed, --pretrain_cfg, --pretrain_epochs)")
+    p.add_argument("--pretrain_frames", type=int, default=200, help="unlabelled frames simulated (train half used)")
+    p.add_argument("--pretrain_seed", type=int, default=UNLABELED_SEED, help="their simulator seed")
+    p.add_argument("--pretrain_epochs", type=int, default=3)
+    p.add_argument("--pretrain_cfg", default=PRETRAIN_CFG, help="TrailPretrain cfg of SECOND's backbone")
+    p.add_argument("--jobs", type=int, default=2, help="2: both fine-tunings at once, one core each (1: in turn)")
     p.add_argument("--batch", type=int, default=2)
     p.add_argument("--workers", type=int, default=0)
     p.add_argument("--log_interval", type=int, default=10)
     p.add_argument("--vis_frames", type=int, default=4, help="val frames drawn as bird's-eye views")
     p.add_argument("--score_thresh", type=float, default=0.3)
-    p.add_argument("--pretrain_cfg", default=PRETRAIN_CFG, help="TrailPretrain cfg of SECOND's backbone")
     p.add_argument("--start_time", type=float, default=None, help="epoch seconds the run began (ETA includes it)")
     args = p.parse_args(argv)
-    for key in ("frames", "pretrain_epochs", "finetune_epochs", "batch"):
+    for key in ("frames", "pretrain_frames", "pretrain_epochs", "finetune_iters", "batch", "jobs"):
         if getattr(args, key) < 1:
             p.error(f"--{key} must be >= 1, got {getattr(args, key)}")
-    if args.frames < 2:
-        p.error("--frames must be >= 2 (half train, half val)")
+    if args.finetune_epochs is not None and args.finetune_epochs < 1:
+        p.error(f"--finetune_epochs must be >= 1, got {args.finetune_epochs}")
+    if args.frames < 2 or args.pretrain_frames < 2:
+        p.error("--frames and --pretrain_frames must be >= 2 (half train, half val)")
     if not 0.0 < args.label_ratio <= 1.0:
         p.error(f"--label_ratio must be in (0, 1], got {args.label_ratio}")
     return args
@@ -385,8 +546,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     qs.out.mkdir(parents=True, exist_ok=True)
     start = args.start_time or time.time()
     Progress(qs.stages(), start).run_all()
+    runs = ([qs.pre_dir] if args.pretrain else []) + list(qs.runs.values())
     print(f"\n==== [quickstart done in {_fmt(time.time() - start)}] table {qs.out / 'quickstart_table.md'}, "
-          f"PNGs {qs.out / 'vis'}, runs {qs.pre_dir}, {qs.runs['scratch']}, {qs.runs['trail']}", flush=True)
+          f"PNGs {qs.out / 'vis'}, runs {', '.join(map(str, runs))}", flush=True)
     return 0
 
 

@@ -5,7 +5,7 @@ import argparse
 import copy
 import logging
 from pathlib import Path
-from typing import Any, Dict, Tuple
+from typing import Any, Dict, Optional, Tuple
 
 import torch
 
@@ -25,6 +25,13 @@ from pcdet_trail.utils.common_utils import set_random_seed
 from pcdet_trail.utils.cpu_features import cap_workers, configure_threads
 
 
+def _loader_seed(args: argparse.Namespace) -> Optional[int]:
+    """Dataloader workers' base seed: --seed, else OpenPCDet's 666 under --fix_random_seed, else none."""
+    if getattr(args, "seed", None) is not None:
+        return args.seed
+    return 666 if args.fix_random_seed else None
+
+
 def _build_data(cfg: Any, args: argparse.Namespace, ctx: RunContext, logger: logging.Logger, training: bool):
     args.workers, note = cap_workers(args.workers)
     if note:
@@ -34,7 +41,7 @@ def _build_data(cfg: Any, args: argparse.Namespace, ctx: RunContext, logger: log
         dist=ctx.distributed, workers=args.workers, logger=logger, training=training,
         merge_all_iters_to_one_epoch=args.merge_all_iters_to_one_epoch if training else False,
         total_epochs=args.epochs if training else 0,
-        seed=666 if (training and args.fix_random_seed) else None)
+        seed=_loader_seed(args) if training else None)
 
 
 def _build_model(cfg: Any, args: argparse.Namespace, ctx: RunContext, dataset: Any, logger: logging.Logger):
@@ -81,7 +88,9 @@ def main(args: argparse.Namespace, cfg: Any) -> Dict[str, Any]:
     ctx = setup_run(args, cfg)
     args.batch_size = per_process_batch_size(args.batch_size, cfg, ctx.world_size)
     args.epochs = int(cfg.OPTIMIZATION.NUM_EPOCHS if args.epochs is None else args.epochs)
-    if args.fix_random_seed:
+    if getattr(args, "seed", None) is not None:
+        set_random_seed(args.seed + cfg.LOCAL_RANK)
+    elif args.fix_random_seed:
         set_random_seed(666 + cfg.LOCAL_RANK)
     require_file(args.pretrained_model, "--pretrained_model")
     require_file(args.ckpt, "--ckpt")

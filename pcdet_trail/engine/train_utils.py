@@ -342,8 +342,9 @@ def train_model(model: torch.nn.Module, optimizer: Any, train_loader: Any, model
         raise ConfigError("the training dataloader is empty (0 iterations per epoch): "
                           "check DATA_CONFIG and --batch_size")
     dataloader_iter = iter(train_loader) if opts.merge_all_iters_to_one_epoch else None
+    hidden = {"disable": True} if opts.rank != 0 else {}  # rank 0: tqdm's default (TQDM_DISABLE=1 hides it too)
     with tqdm.trange(start_epoch, total_epochs, desc="epochs", dynamic_ncols=True, leave=(opts.rank == 0),
-                     disable=(opts.rank != 0)) as tbar:
+                     **hidden) as tbar:
         for cur_epoch in tbar:
             if train_sampler is not None and hasattr(train_sampler, "set_epoch"):
                 train_sampler.set_epoch(cur_epoch)

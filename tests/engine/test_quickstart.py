@@ -70,38 +70,19 @@ def _numbers(row: str):
     return [None if c.strip() == "n/a" else float(c) for c in row.strip().strip("|").split("|")[1:]]
 
 
-@pytest.mark.slow
-def test_quickstart_tiny_end_to_end(tmp_path):
-    env = dict(os.environ, QUICKSTART_FRAMES="4", QUICKSTART_PRETRAIN_EPOCHS="1", QUICKSTART_FINETUNE_EPOCHS="1",
-               QUICKSTART_VIS_FRAMES="1", QUICKSTART_SKIP_SETUP="1", QUICKSTART_DATA=str(tmp_path / "data"),
-               QUICKSTART_OUT=str(tmp_path / "out"), QUICKSTART_WORKERS="0", OMP_NUM_THREADS="2")
+def _quickstart(tmp_path, out: str, **knobs) -> subprocess.CompletedProcess:
+    env = dict(os.environ, QUICKSTART_FRAMES="4", QUICKSTART_FINETUNE_EPOCHS="1", QUICKSTART_VIS_FRAMES="1",
+               QUICKSTART_SKIP_SETUP="1", QUICKSTART_DATA=str(tmp_path / "data"), QUICKSTART_OUT=str(tmp_path / out),
+               QUICKSTART_WORKERS="0", OMP_NUM_THREADS="2", **knobs)
     env.pop(CONSOLE_LEVEL_ENV, None)  # the quickstart's own default (WARNING for its stages)
     proc = subprocess.run(["bash", str(REPO / "scripts" / "quickstart.sh")], cwd=tmp_path, env=env,
                           capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, (proc.stdout[-3000:], proc.stderr[-3000:])
-    out = tmp_path / "out"
-    stage_lines = re.findall(r"==== \[quickstart (\d)/5 \| \d+m\d\ds elapsed \| about \d+m\d\ds left\] (.*)", proc.stdout)
-    assert [int(n) for n, _ in stage_lines] == [1, 2, 3, 4, 5]
-    assert "pre-training SECOND's backbone with TraIL-Det" in stage_lines[1][1]
-    assert "train:" in proc.stderr and "eval:" in proc.stderr  # the training / evaluation progress bars
-    assert "DATA_CONFIG.UNLABELED True" in proc.stdout and "--pretrained_model" in proc.stdout  # commands shown
-    console = proc.stdout + proc.stderr
-    for noise in QUIET_IN_CONSOLE:  # cfg dump, arguments, checkpoint and per-iteration lines: log files only
-        assert noise not in console, noise
-    assert len(console.splitlines()) < 120  # ~50 lines (stages, commands, bars, table, files); ~1060 at INFO
+    return proc
 
-    # pre-training wrote a checkpoint; the TraIL-Det fine-tuning loaded its backbone (not the head)
-    assert (out / "pretrain" / "ckpt" / "checkpoint_epoch_1.pth").is_file()
-    trail_log = next((out / "finetune_trail").glob("log_train_*.txt")).read_text()
-    loaded, total = map(int, re.search(r"==> Done \(loaded (\d+)/(\d+)\)", trail_log).groups())
-    assert 0 < loaded < total
-    assert "Not updated weight" in trail_log and "Not updated weight" not in console  # the head's weights
-    scratch_log = next((out / "finetune_scratch").glob("log_train_*.txt")).read_text()
-    assert "pretrained_model None" in scratch_log
-    for noise in QUIET_IN_CONSOLE:
-        assert noise in scratch_log, noise
 
-    # the table: printed, saved, and equal to the evaluator's numbers
+def _check_table(proc: subprocess.CompletedProcess, out: Path) -> None:
+    """The table: printed, saved, and equal to the evaluator's numbers."""
     lines = proc.stdout.splitlines()
     head = lines.index(TABLE_HEAD)
     rows = {line.split("|")[1].strip(): _numbers(line) for line in lines[head + 2:head + 5]}
@@ -112,11 +93,42 @@ def test_quickstart_tiny_end_to_end(tmp_path):
         assert rows[name][0] == pytest.approx(moderate_mean(table), abs=0.006)
     assert rows["TraIL-Det - Scratch"][0] == pytest.approx(rows["TraIL-Det (ours)"][0] - rows["Scratch"][0], abs=0.011)
     assert TABLE_HEAD in (out / "quickstart_table.md").read_text()
-    summary = json.loads((out / "results.json").read_text())
-    assert set(summary) == {"Scratch", "TraIL-Det (ours)"}
+    assert set(json.loads((out / "results.json").read_text())) == {"Scratch", "TraIL-Det (ours)"}
 
+
+def _loaded(run_dir: Path) -> tuple:
+    log = next(run_dir.glob("log_train_*.txt")).read_text()
+    return tuple(map(int, re.search(r"==> Done \(loaded (\d+)/(\d+)\)", log).groups()))
+
+
+@pytest.mark.slow
+def test_quickstart_tiny_end_to_end(tmp_path):
+    """Default path (the model zoo backbone, both fine-tunings at once), then QUICKSTART_PRETRAIN=1 on the same
+    data (the simulation is reused), then that run resumed (every stage skipped but the report)."""
+    proc = _quickstart(tmp_path, "zoo")
+    out = tmp_path / "zoo"
+    stage_lines = re.findall(r"==== \[quickstart (\d)/4 \| \d+m\d\ds elapsed \| about \d+m\d\ds left\] (.*)", proc.stdout)
+    assert [int(n) for n, _ in stage_lines] == [1, 2, 3, 4]
+    assert "the pre-trained backbone: model_zoo/second_tiny_trail_sim_kitti.pth.xz" in stage_lines[1][1]
+    assert "as its card second_tiny_trail_sim_kitti.json says" in proc.stdout  # sha256 checked
+    assert "at once, one core each" in stage_lines[2][1] and "train x2:" in proc.stderr  # one bar for both
+    assert "epochs:" not in proc.stderr and "eval:" not in proc.stderr  # the runs' own bars are off
+    assert proc.stdout.count("$ ") == 3 and "--seed 0" in proc.stdout  # simulate + the two fine-tunings
+    console = proc.stdout + proc.stderr
+    for noise in QUIET_IN_CONSOLE:  # cfg dump, arguments, checkpoint and per-iteration lines: log files only
+        assert noise not in console, noise
+    assert len(console.splitlines()) < 80
+    loaded, total = _loaded(out / "finetune_trail")  # the zoo backbone, not the head (nor the step counter)
+    assert 0 < loaded < total
+    scratch_log = next((out / "finetune_scratch").glob("log_train_*.txt")).read_text()
+    assert "pretrained_model None" in scratch_log and "model_zoo" in next(
+        (out / "finetune_trail").glob("log_train_*.txt")).read_text()
+    for noise in QUIET_IN_CONSOLE:
+        assert noise in scratch_log, noise
+    _check_table(proc, out)
+    assert "The benchmark" not in proc.stdout  # 4 frames, 1 epoch: not the card's settings, no comparison
     pngs = {p.name for p in (out / "vis").glob("*.png")}
-    assert {"ap_bars.png", "loss_pretrain.png", "loss_finetune.png"} <= pngs
+    assert {"ap_bars.png", "loss_finetune.png"} <= pngs and "loss_pretrain.png" not in pngs
     assert any(n.startswith("bev_compare_") for n in pngs)
     assert all(p.read_bytes()[:8] == PNG_MAGIC for p in (out / "vis").glob("*.png"))
     pages = sorted(p.name for p in (out / "vis").glob("view3d_*.html"))
@@ -124,22 +136,45 @@ def test_quickstart_tiny_end_to_end(tmp_path):
     page = (out / "vis" / pages[0]).read_text()
     assert '"scoreThresh":0.3' in page and "score &gt;= 0.3" in page  # the slider starts where the title says
 
-    # resumed: every finished stage is skipped, the report is made again
-    resumed = subprocess.run(["bash", str(REPO / "scripts" / "quickstart.sh")], cwd=tmp_path,
-                             env=dict(env, QUICKSTART_RESUME="1"), capture_output=True, text=True, timeout=300)
-    assert resumed.returncode == 0, resumed.stderr[-3000:]
-    assert resumed.stdout.count("(done earlier: skipped)") == 4 and TABLE_HEAD in resumed.stdout
+    knobs = dict(QUICKSTART_PRETRAIN="1", QUICKSTART_PRETRAIN_FRAMES="4", QUICKSTART_PRETRAIN_EPOCHS="1",
+                 QUICKSTART_JOBS="1")
+    pre = _quickstart(tmp_path, "pre", **knobs)
+    out = tmp_path / "pre"
+    assert "(done earlier: skipped)" in pre.stdout.split("\n==== [quickstart 2/4")[0]  # the same data set
+    assert "pre-training SECOND's backbone with TraIL-Det on 2 unlabelled frames" in pre.stdout
+    assert "DATA_CONFIG.UNLABELED True" in pre.stdout and "one after the other" in pre.stdout
+    assert (tmp_path / "data_unlabeled" / "training" / "velodyne").is_dir()
+    assert not list((tmp_path / "data_unlabeled").glob("kitti_infos_*.pkl"))  # no labelled infos made or read
+    assert (out / "pretrain" / "ckpt" / "checkpoint_epoch_1.pth").is_file()
+    assert str(out / "pretrain" / "ckpt" / "checkpoint_epoch_1.pth") in next(
+        (out / "finetune_trail").glob("log_train_*.txt")).read_text()
+    assert 0 < _loaded(out / "finetune_trail")[0] < _loaded(out / "finetune_trail")[1]
+    _check_table(pre, out)
+    assert (out / "vis" / "loss_pretrain.png").read_bytes()[:8] == PNG_MAGIC
+
+    resumed = _quickstart(tmp_path, "pre", QUICKSTART_RESUME="1", **knobs)
+    assert resumed.stdout.count("(done earlier: skipped)") == 3 and TABLE_HEAD in resumed.stdout
 
 
 def test_missing_inputs_and_foreign_data_folder_are_clear_errors(tmp_path):
     from pcdet_trail.engine.quickstart import QuickstartError, Quickstart, parse_args
 
     qs = Quickstart(parse_args(["--data", str(tmp_path / "d"), "--out", str(tmp_path / "o"), "--frames", "4",
-                                "--pretrain_cfg", "cfgs/trail_models/none.yaml"]))
+                                "--pretrain", "--pretrain_cfg", "cfgs/trail_models/none.yaml"]))
     with pytest.raises(QuickstartError, match="pre-training cfg cfgs/trail_models/none.yaml not found"):
         qs.pretrain()
     with pytest.raises(QuickstartError, match="pre-trained checkpoint .* missing"):
         qs.finetune("trail")
+    missing = Quickstart(parse_args(["--out", str(tmp_path / "o"), "--pretrained_ckpt", str(tmp_path / "no.pth")]))
+    with pytest.raises(QuickstartError, match="no.pth missing .*QUICKSTART_PRETRAIN=1"):
+        missing.check_backbone()
+    zoo = REPO / "model_zoo" / "second_tiny_trail_sim_kitti"
+    changed = tmp_path / "zoo" / "second_tiny_trail_sim_kitti.pth.xz"  # a truncated copy beside its real card
+    changed.parent.mkdir()
+    changed.write_bytes(Path(f"{zoo}.pth.xz").read_bytes()[:1000])
+    (tmp_path / "zoo" / "second_tiny_trail_sim_kitti.json").write_text(Path(f"{zoo}.json").read_text())
+    with pytest.raises(QuickstartError, match="sha256 differs"):
+        Quickstart(parse_args(["--out", str(tmp_path / "o"), "--pretrained_ckpt", str(changed)])).check_backbone()
     (tmp_path / "d").mkdir()
     (tmp_path / "d" / "mine.txt").write_text("a user's file")
     with pytest.raises(QuickstartError, match="not a quickstart data set .* refusing to overwrite"):
@@ -172,3 +207,18 @@ def test_the_stages_console_level_defaults_to_warning_and_the_user_wins(monkeypa
     assert child_env()[CONSOLE_LEVEL_ENV] == "WARNING"
     monkeypatch.setenv(CONSOLE_LEVEL_ENV, "INFO")
     assert child_env()[CONSOLE_LEVEL_ENV] == "INFO"
+
+
+def test_the_benchmarks_figures_are_printed_only_for_the_cards_settings(tmp_path):
+    """With the defaults the two fine-tunings are the label-efficiency benchmark's runs of the seed: the card's
+    per-seed figures are shown; other settings (or a backbone pre-trained here) get no comparison."""
+    from pcdet_trail.engine.quickstart import Quickstart, parse_args
+
+    card = json.loads((REPO / "model_zoo" / "second_tiny_trail_sim_kitti.json").read_text())
+    seed0 = card["benchmark"]["per_seed"]["0"]
+    lines = Quickstart(parse_args(["--out", str(tmp_path)])).benchmark_lines()
+    assert card["benchmark"]["gain"] in lines[0]
+    assert f"Its seed 0: scratch {seed0['scratch']:.2f}, TraIL-Det {seed0['trail']:.2f}" in lines[1]
+    assert len(Quickstart(parse_args(["--out", str(tmp_path), "--seed", "99"])).benchmark_lines()) == 1
+    assert Quickstart(parse_args(["--out", str(tmp_path), "--finetune_iters", "200"])).benchmark_lines() == []
+    assert Quickstart(parse_args(["--out", str(tmp_path), "--pretrain"])).benchmark_lines() == []

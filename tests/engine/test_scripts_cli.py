@@ -2,13 +2,15 @@
 running from scripts/, and one-line errors for user mistakes."""
 import argparse
 import os
+import subprocess
 import sys
 
 import pytest
+import torch
 
 sys.path.insert(0, os.path.dirname(__file__))
 import engine_tiny_plugin  # noqa: E402
-from engine_subprocess import REPO, error_lines, run_inprocess, run_script  # noqa: E402
+from engine_subprocess import REPO, error_lines, plugin_env, run_inprocess, run_script  # noqa: E402
 
 from pcdet_trail.engine import cli  # noqa: E402
 from pcdet_trail.engine.tb_logger import read_scalars  # noqa: E402
@@ -160,3 +162,27 @@ def test_nan_loss_stops_the_script_with_the_iteration(tmp_path, capsys):
     cfg_file = engine_tiny_plugin.write_tiny_cfg(tmp_path, epochs=2, overrides={"MODEL.NAN_AT_STEP": 3})
     err = _inprocess_error(capsys, "train.py", "--cfg_file", cfg_file, "--output_dir", tmp_path / "o", "--workers", 0)
     _assert_one_error_line(err, "train.py", "non-finite loss", "at iteration 3 (epoch 1, batch 1)")
+
+
+def _weights_after_one_epoch(root, name: str, *launch) -> dict:
+    """Train the tiny cfg one epoch with `launch` (a script and its seeding arguments); its checkpoint's weights."""
+    cfg_file = engine_tiny_plugin.write_tiny_cfg(root, name=f"{name}.yaml", epochs=1)
+    out = root / name
+    script, *seeding = launch
+    cmd = [sys.executable, str(REPO / script), *seeding, "--cfg_file", str(cfg_file), "--output_dir", str(out),
+           "--workers", "0", "--max_ckpt_save_num", "1"]
+    proc = subprocess.run(cmd, cwd=REPO, env=plugin_env(), capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return load_checkpoint(out / "ckpt" / "checkpoint_epoch_1.pth")["model_state"]
+
+
+def test_seed_flag_reproduces_the_label_efficiency_drivers_seeded_runs(tmp_path):
+    """`train.py --seed N` (what the quickstart runs) is the benchmark driver's `--seeded_train N -- ...`: the
+    same weights after training, so the quickstart's fine-tunings are the benchmark's runs of that seed."""
+    flag = _weights_after_one_epoch(tmp_path, "flag", "scripts/train.py", "--seed", "3")
+    driver = _weights_after_one_epoch(tmp_path, "driver", "benchmarks/label_efficiency.py", "--seeded_train", "3",
+                                      "--")
+    other = _weights_after_one_epoch(tmp_path, "other", "scripts/train.py", "--seed", "4")
+    assert flag.keys() == driver.keys()
+    assert all(torch.equal(flag[k], driver[k]) for k in flag)
+    assert any(not torch.equal(flag[k], other[k]) for k in flag if flag[k].is_floating_point())
