@@ -27,8 +27,8 @@ augmentation) and picks the labelled subset (`LABEL_RATIO_SEED s`); each pre-tra
 
 Pre-training set and views: `--pretrain_data waymo` (default; Waymo -> KITTI, aligned by `--align shift`:
 DATA_CONFIG.SHIFT_COOR [0, 0, -1.73] puts Waymo's road where KITTI's is) or `kitti` (in-domain: unlabelled
-KITTI-format frames of another simulator seed); `--views paper` (default: flips, [-pi, pi], [0.5, 1.5] per view) or
-`translate` (a shift per view only, no flip / rotation / scaling). Each combination needs its own `--out`.
+KITTI-format frames of another simulator seed); `--views translate` (default: a shift per view only, no flip /
+rotation / scaling) or `paper` (flips, [-pi, pi], [0.5, 1.5] per view). Each combination needs its own `--out`.
 
 Fine-tuning LR of a pre-trained backbone: `--backbone_lr_scale F` fine-tunes the pre-trained variants with
 `OPTIMIZATION.LR_SCALE` F on every module the pre-training checkpoint holds (SECOND: backbone_3d, backbone_2d), the
@@ -105,13 +105,15 @@ PRETRAIN_SEC_PER_ITER = {"second": 2.4, "pointrcnn": 0.6}
 CORES = os.cpu_count() or 1
 # throughput of 2 single-threaded jobs over one 2-thread job (the numba sparse kernels are serial)
 PARALLEL_SPEEDUP = 1.5
-# --views: per-view augmentation of the pre-training (DATA_CONFIG.TRAIL_VIEWS.VIEW_AUG keys over the cfg's).
-# `paper`: the paper's flips, [-pi, pi] rotation and [0.5, 1.5] scaling, as the TrailPretrain cfgs ship them;
-# `translate`: a shift per view only, which leaves every object's heading and size as it was (the features are
-# asked to agree across views, so whatever differs between the views is what they learn to ignore)
-VIEWS = {"paper": {},
+# --views: per-view augmentation of the pre-training (they replace the cfg's DATA_CONFIG.TRAIL_VIEWS.VIEW_AUG
+# augmentation keys; DROPOUT and MAX_POINTS stay the cfg's). `translate` (the default, as the TrailPretrain cfgs
+# ship since the 20 % benchmark chose it): a shift per view only, which leaves every object's heading and size
+# as it was (the features are asked to agree across views, so whatever differs between the views is what they
+# learn to ignore); `paper`: the paper's flips, [-pi, pi] rotation and [0.5, 1.5] scaling
+VIEWS = {"paper": {"FLIP_X": True, "FLIP_Y": True, "ROT_RANGE": [-3.14159265, 3.14159265], "SCALE_RANGE": [0.5, 1.5]},
          "translate": {"FLIP_X": False, "FLIP_Y": False, "ROT_RANGE": [0.0, 0.0], "SCALE_RANGE": [1.0, 1.0],
                        "TRANSLATE_STD": [2.0, 2.0, 0.2]}}
+VIEW_AUG_KEYS = ("FLIP_X", "FLIP_Y", "ROT_RANGE", "SCALE_RANGE", "TRANSLATE_STD")  # what --views replaces
 KITTI_SENSOR_HEIGHT = 1.73  # KITTI's Velodyne above the road (m); Waymo's vehicle frame has the road at z = 0
 UNLABELED_KITTI_SEED = 7  # --pretrain_data kitti: another simulator seed than the fine-tuning set (0)
 MAIN_VARIANTS = ("scratch", "proposalcontrast", "trail")
@@ -269,7 +271,8 @@ class Benchmark:
         `--pretrain_data`: the Waymo-format one (`waymo`, the default: OpenPCDet's waymo_dataset.yaml as its base and
         KITTI's 4 point features x, y, z, intensity, so the first conv of the backbone keeps its shape) or unlabelled
         KITTI-format frames (`kitti`, in-domain: kitti_dataset.yaml, another simulator seed than the fine-tuning
-        set). Waymo's road lies at z = 0, KITTI's 1.73 m below the sensor: `--align shift` (the default) moves the
+        set; the DATA_CONFIG base resets the pre-training cfg's FOV_POINTS_ONLY False to the dataset's True, so
+        the views hold the camera's field of view as fine-tuning does, and second_tiny_kitti.yaml now says so). Waymo's road lies at z = 0, KITTI's 1.73 m below the sensor: `--align shift` (the default) moves the
         Waymo points by DATA_CONFIG.SHIFT_COOR [0, 0, -1.73] so that the backbone sees the road where fine-tuning
         shows it; `--align range` shifts the z range by +1.7 m instead (the input z then differs by 1.7 m between
         pre-training and fine-tuning; the earlier benchmark rows were made so). `--views` picks the per-view
@@ -283,7 +286,8 @@ class Benchmark:
         base = cfg_from_yaml_file(DETECTORS[detector][1], EasyDict())
         pc_range = list(base.DATA_CONFIG.POINT_CLOUD_RANGE)
         views = _plain(base.DATA_CONFIG.TRAIL_VIEWS)
-        views["VIEW_AUG"] = {**views.get("VIEW_AUG", {}), **VIEWS[self.args.views]}
+        kept = {k: v for k, v in views.get("VIEW_AUG", {}).items() if k not in VIEW_AUG_KEYS}
+        views["VIEW_AUG"] = {**kept, **VIEWS[self.args.views]}
         data = {"UNLABELED": True, "DATA_AUGMENTOR": {"DISABLE_AUG_LIST": ["placeholder"], "AUG_CONFIG_LIST": []},
                 "DATA_PROCESSOR": _plain(base.DATA_CONFIG.DATA_PROCESSOR), "TRAIL_VIEWS": views}
         if self.args.pretrain_data == "waymo":
@@ -804,9 +808,9 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     p.add_argument("--align", choices=("shift", "range"), default="shift",
                    help="Waymo -> KITTI: SHIFT_COOR [0, 0, -1.73] on the Waymo points (default) or the z range "
                         "shifted by +1.7 m (the earlier rows)")
-    p.add_argument("--views", choices=sorted(VIEWS), default="paper",
-                   help="per-view augmentation of the pre-training: the paper's (flips, rotation, scaling) or a "
-                        "shift per view only")
+    p.add_argument("--views", choices=sorted(VIEWS), default="translate",
+                   help="per-view augmentation of the pre-training: a shift per view only (default, as the "
+                        "TrailPretrain cfgs ship) or the paper's (flips, rotation, scaling)")
     p.add_argument("--pretrain_voxels", choices=("finetune", "cfg"), default="finetune",
                    help="pre-training voxel size / voxel cap / sampled points: the fine-tuning cfg's (default) or the "
                         "pre-training cfg's own (second_tiny_kitti.yaml: 0.2 m x/y voxels)")

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
+import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -140,9 +141,10 @@ def test_run_reports_mean_and_std_over_seeds(tmp_path, monkeypatch, jobs):
     assert "| TraIL-Det (k=7) − Scratch | +5.00 ± 0.00 (n=2, above in 2/2) | " \
            "+5.00 ± 0.00 (n=2, above in 2/2) |" in text
     assert "100 optimiser steps at every label ratio, i.e. epochs 20%: 25, 100%: 5" in text
-    assert "Sizes: 200 Waymo-format frames (`--align shift`), paper views (`--views paper`), for pre-training" in text
+    assert ("Sizes: 200 Waymo-format frames (`--align shift`), translate views (`--views translate`), for "
+            "pre-training") in text
     in_domain = le.Benchmark(le.parse_args(["--out", str(tmp_path / "le2"), "--pretrain_data", "kitti", "--views",
-                                            "translate"]))
+                                            "paper"]))
     assert in_domain._pretrain_set_text().startswith("200 unlabelled KITTI-format frames of simulator seed 7")
     assert (bench.out / "label_efficiency_second.png").stat().st_size > 1000
     assert json.loads((bench.out / "results.json").read_text())["second"]["trail"]["1"] == {"0": 15.0, "2": 17.0}
@@ -250,11 +252,26 @@ def test_pretraining_takes_the_fine_tuning_voxels_by_default(tmp_path):
     voxels = {p["NAME"]: p for p in bench.pretrain_data_cfg("second")["DATA_PROCESSOR"]}
     assert voxels["transform_points_to_voxels"]["VOXEL_SIZE"] == [0.1, 0.1, 0.1]  # second_tiny.yaml's
     assert voxels["transform_points_to_voxels"]["MAX_NUMBER_OF_VOXELS"] == {"train": 16000, "test": 40000}
-    own = le.Benchmark(le.parse_args(["--out", str(tmp_path), "--pretrain_voxels", "cfg", "--dry_run"]))
-    own_voxels = {p["NAME"]: p for p in own.pretrain_data_cfg("second")["DATA_PROCESSOR"]}
-    assert own_voxels["transform_points_to_voxels"]["VOXEL_SIZE"] == [0.2, 0.2, 0.1]  # second_tiny_kitti.yaml's
     points = {p["NAME"]: p for p in bench.pretrain_data_cfg("pointrcnn")["DATA_PROCESSOR"]}
     assert points["sample_points"]["NUM_POINTS"] == {"train": 4096, "test": 4096}
+    own = le.Benchmark(le.parse_args(["--out", str(tmp_path), "--pretrain_voxels", "cfg", "--dry_run"]))
+    shipped = yaml.safe_load((REPO / "cfgs" / "trail_models" / "second_tiny_kitti.yaml").read_text())
+    # the pre-training cfg's own processors (since the benchmark's choice, second_tiny.yaml's voxels as well)
+    assert own.pretrain_data_cfg("second")["DATA_PROCESSOR"] == shipped["DATA_CONFIG"]["DATA_PROCESSOR"]
+
+
+def test_the_shipped_tiny_pretraining_cfg_is_the_benchmarks_in_domain_one(tmp_path):
+    """cfgs/trail_models/second_tiny_kitti.yaml is what the driver pre-trains in-domain with its defaults (views,
+    voxels): the model zoo entry's recipe, which `bash scripts/quickstart.sh` with QUICKSTART_PRETRAIN=1 runs."""
+    from easydict import EasyDict
+    from pcdet_trail.config import cfg_from_yaml_file
+
+    bench = le.Benchmark(le.parse_args(["--out", str(tmp_path), "--dry_run", "--pretrain_data", "kitti"]))
+    made = le._plain(cfg_from_yaml_file(str(bench.pretrain_cfg("second")), EasyDict()))
+    shipped = le._plain(cfg_from_yaml_file(str(REPO / "cfgs" / "trail_models" / "second_tiny_kitti.yaml"),
+                                           EasyDict()))
+    made.pop("_BASE_CONFIG_"), shipped.pop("_BASE_CONFIG_")
+    assert made == shipped
 
 
 def test_pretraining_sets_alignment_and_views(tmp_path):
@@ -271,19 +288,23 @@ def test_pretraining_sets_alignment_and_views(tmp_path):
     assert "SHIFT_COOR" not in ranged and ranged["POINT_CLOUD_RANGE"][2::3] == pytest.approx([-1.3, 2.7])
     indomain = data_cfg("--pretrain_data", "kitti")
     assert indomain["_BASE_CONFIG_"].endswith("kitti_dataset.yaml") and "SHIFT_COOR" not in indomain
-    assert aligned["TRAIL_VIEWS"]["VIEW_AUG"]["ROT_RANGE"] == pytest.approx([-3.14159265, 3.14159265])
-    shifted = data_cfg("--views", "translate")["TRAIL_VIEWS"]["VIEW_AUG"]
+    shifted = aligned["TRAIL_VIEWS"]["VIEW_AUG"]  # the default: --views translate
     assert shifted["ROT_RANGE"] == [0.0, 0.0] and shifted["SCALE_RANGE"] == [1.0, 1.0] and not shifted["FLIP_X"]
     assert shifted["TRANSLATE_STD"] == [2.0, 2.0, 0.2] and shifted["MAX_POINTS"] == 20000  # the rest kept
+    assert data_cfg("--views", "translate")["TRAIL_VIEWS"]["VIEW_AUG"] == shifted
+    paper = data_cfg("--views", "paper")["TRAIL_VIEWS"]["VIEW_AUG"]
+    assert paper["ROT_RANGE"] == pytest.approx([-3.14159265, 3.14159265]) and paper["SCALE_RANGE"] == [0.5, 1.5]
+    assert paper["FLIP_X"] and paper["FLIP_Y"] and "TRANSLATE_STD" not in paper  # as the earlier rows ran
+    assert paper["DROPOUT"] == shifted["DROPOUT"] and paper["MAX_POINTS"] == 20000
     bench = le.Benchmark(le.parse_args(["--out", str(tmp_path), "--dry_run", "--pretrain_data", "kitti"]))
     assert bench.pretrain_root.name == "sim_kitti_unlabeled" and bench.pretrain_cfg("second").name == \
         "second_trail_kitti.yaml"
 
 
-def test_a_pretraining_made_with_other_voxels_is_not_reused(tmp_path):
+def test_a_pretraining_made_with_other_views_is_not_reused(tmp_path):
     import yaml
 
-    own = le.Benchmark(le.parse_args(["--out", str(tmp_path), "--pretrain_voxels", "cfg", "--dry_run"]))
+    own = le.Benchmark(le.parse_args(["--out", str(tmp_path), "--views", "paper", "--dry_run"]))
     run_dir = tmp_path / "runs" / "second" / "pretrain_trail"
     (run_dir / "ckpt").mkdir(parents=True)
     (run_dir / "ckpt" / f"checkpoint_epoch_{own.sizes.pretrain_epochs}.pth").write_bytes(b"x")

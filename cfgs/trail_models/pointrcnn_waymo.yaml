@@ -29,8 +29,10 @@ DATA_CONFIG:
     # two paired views per frame (pcdet_trail/trail/views.py); replaces DATA_AUGMENTOR in pre-training
     TRAIL_VIEWS:
         SHARED_AUG: {FLIP_X: True, FLIP_Y: True, ROT_RANGE: [-0.3925, 0.3925], SCALE_RANGE: [0.95, 1.05]}
-        VIEW_AUG: {FLIP_X: True, FLIP_Y: True, ROT_RANGE: [-3.14159265, 3.14159265], SCALE_RANGE: [0.5, 1.5],
-                   DROPOUT: 0.1, MAX_POINTS: 120000}
+        # per view: a shift only. The paper's views (FLIP_X / FLIP_Y True, ROT_RANGE [-3.14159265, 3.14159265],
+        # SCALE_RANGE [0.5, 1.5]) cost 6.3 moderate mAP at 20 % of the labels against these (BENCHMARKS.md)
+        VIEW_AUG: {FLIP_X: False, FLIP_Y: False, ROT_RANGE: [0.0, 0.0], SCALE_RANGE: [1.0, 1.0],
+                   TRANSLATE_STD: [2.0, 2.0, 0.2], DROPOUT: 0.1, MAX_POINTS: 120000}
         NUM_RESERVED: 18000
         CENTRAL_RATIO: 0.8
         EGO_HALF_SIZE: 3.0

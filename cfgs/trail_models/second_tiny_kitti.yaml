@@ -1,11 +1,13 @@
 # TraIL-Det pre-training at CPU size (tests, quick experiments): the backbone of cfgs/kitti_models/second_tiny.yaml
-# (slim BEV backbone, z voxels of 0.1 m; same module names and shapes: x/y voxel size and range do not change
-# any weight shape), 0.2 m voxels over a +-25.6 m square range, at most 4000 voxels per view, 128 proposals and
-# a small MAE / D&S head. The checkpoint loads with
-# `scripts/train.py --cfg_file cfgs/kitti_models/second_tiny.yaml --pretrained_model <ckpt>`.
+# (slim BEV backbone; same module names and shapes), its 0.1 m voxels (at most 16000 per view) over a +-25.6 m
+# square range, 128 proposals, a small MAE / D&S head and a shift as the only per-view change. This is the cfg of
+# the label-efficiency benchmark's in-domain pre-training and of the model zoo entry
+# model_zoo/second_tiny_trail_sim_kitti.pth.xz (`bash scripts/quickstart.sh` with QUICKSTART_PRETRAIN=1 runs it).
+# The checkpoint loads with `scripts/train.py --cfg_file cfgs/kitti_models/second_tiny.yaml --pretrained_model <ckpt>`.
 _BASE_CONFIG_: cfgs/trail_models/second_kitti.yaml
 
 DATA_CONFIG:
+    FOV_POINTS_ONLY: True  # the camera's field of view, as fine-tuning sees it (and as the model zoo entry was made)
     POINT_CLOUD_RANGE: [-25.6, -25.6, -3, 25.6, 25.6, 1]
     DATA_PROCESSOR:
         - NAME: mask_points_and_boxes_outside_range
@@ -18,16 +20,18 @@ DATA_CONFIG:
           }
 
         - NAME: transform_points_to_voxels
-          VOXEL_SIZE: [0.2, 0.2, 0.1]
+          VOXEL_SIZE: [0.1, 0.1, 0.1]  # second_tiny.yaml's: the filters learn at the scale they are fine-tuned at
           MAX_POINTS_PER_VOXEL: 5
           MAX_NUMBER_OF_VOXELS: {
-            'train': 4000,
-            'test': 4000
+            'train': 16000,
+            'test': 40000
           }
     TRAIL_VIEWS:
         SHARED_AUG: {FLIP_X: True, FLIP_Y: True, ROT_RANGE: [-0.3925, 0.3925], SCALE_RANGE: [0.95, 1.05]}
-        VIEW_AUG: {FLIP_X: True, FLIP_Y: True, ROT_RANGE: [-3.14159265, 3.14159265], SCALE_RANGE: [0.5, 1.5],
-                   DROPOUT: 0.1, MAX_POINTS: 20000}
+        # per view: a shift only. The paper's views (FLIP_X / FLIP_Y True, ROT_RANGE [-3.14159265, 3.14159265],
+        # SCALE_RANGE [0.5, 1.5]) cost 6.3 moderate mAP at 20 % of the labels against these (BENCHMARKS.md)
+        VIEW_AUG: {FLIP_X: False, FLIP_Y: False, ROT_RANGE: [0.0, 0.0], SCALE_RANGE: [1.0, 1.0],
+                   TRANSLATE_STD: [2.0, 2.0, 0.2], DROPOUT: 0.1, MAX_POINTS: 20000}
         NUM_RESERVED: 3000
         CENTRAL_RATIO: 0.8
         EGO_HALF_SIZE: 3.0

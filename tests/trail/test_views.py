@@ -178,6 +178,7 @@ def _check_batch(batch: dict, load_original, num_scenes: int, num_proposals: int
 
 def test_kitti_folder_without_labels_feeds_paired_views(unlabeled_kitti):
     cfg = _tiny_cfg(unlabeled_kitti)
+    cfg.DATA_CONFIG.FOV_POINTS_ONLY = False  # the indices below refer to the file's points (the whole sweep)
 
     def load(frame_id):
         return np.fromfile(unlabeled_kitti / "training" / "velodyne" / f"{frame_id}.bin", np.float32).reshape(-1, 4)
