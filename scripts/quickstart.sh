@@ -14,7 +14,8 @@
 #      benchmark's figures for the same settings, and save PNGs (bird's-eye views of both models against the
 #      ground truth, loss curves, AP bars).
 # The stages are pcdet_trail/engine/quickstart.py; each prints the command it runs, and a line before each
-# stage shows the time spent and the time left. About 12 minutes on 2 idle CPU cores with the defaults;
+# stage shows the time spent and the time left. About 12 minutes on 2 idle CPU cores with the defaults (12 min 19 s
+# measured on a fresh clone and venv, 2026-12-22);
 # other jobs on the same cores slow it down a lot.
 #
 #   bash scripts/quickstart.sh
