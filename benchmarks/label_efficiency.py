@@ -183,15 +183,13 @@ def _run(cmd: Sequence, log_file: Path, threads: Optional[int] = None, env_extra
 
 
 def seeded_train(seed: int, train_args: List[str]) -> int:
-    """`scripts/train.py train_args` after seeding python, numpy and torch with `seed`."""
+    """`scripts/train.py --seed seed train_args` (python, numpy and torch seeded before the model is built)."""
     import runpy
 
     from pcdet_trail.engine import cli
-    from pcdet_trail.utils.common_utils import set_random_seed
 
-    set_random_seed(seed)
     namespace = runpy.run_path(str(REPO / "scripts" / "train.py"), run_name="label_efficiency")
-    return cli.run_guarded(lambda: namespace["main"](train_args), "train.py")
+    return cli.run_guarded(lambda: namespace["main"](["--seed", str(seed), *train_args]), "train.py")
 
 
 class Benchmark:

@@ -99,18 +99,26 @@ def _print_log_tail(log: Path, lines: int = LOG_TAIL_LINES) -> None:
           f"above)", *tail, "----", sep="\n", file=sys.stderr, flush=True)
 
 
+def _command_text(cmd: List) -> str:
+    return " ".join(shlex.quote(str(c)) for c in cmd)
+
+
+def _failed(what: str, returncode: int, cmd: List, log_dir: Optional[Path], since: float) -> QuickstartError:
+    """Print the tail of the failed run's log file (its console showed warnings only); the error to raise."""
+    log = _newest_log(log_dir, since) if log_dir is not None and log_dir.is_dir() else None
+    if log is not None:
+        _print_log_tail(log)
+    return QuickstartError(f"{what} failed (exit status {returncode})"
+                           + (f"; full log {log}" if log is not None else "") + f"; command: {_command_text(cmd)}")
+
+
 def _run(cmd: List[str], what: str, log_dir: Optional[Path] = None) -> None:
-    """Run one stage's command; on a failure print the tail of its log file (its console showed warnings only)."""
-    command = " ".join(shlex.quote(str(c)) for c in cmd)
-    print("$ " + command, flush=True)
+    """Run one stage's command; a failure raises with the tail of its log file printed."""
+    print("$ " + _command_text(cmd), flush=True)
     start = time.time() - 1.0  # file-system timestamps may be coarser than time.time()
     proc = subprocess.run([str(c) for c in cmd], cwd=str(REPO), env=child_env())
     if proc.returncode != 0:
-        log = _newest_log(log_dir, start)
-        if log is not None:
-            _print_log_tail(log)
-        raise QuickstartError(f"{what} failed (exit status {proc.returncode})"
-                              + (f"; full log {log}" if log is not None else "") + f"; command: {command}")
+        raise _failed(what, proc.returncode, cmd, log_dir, start)
 
 
 def _stamped(root: Path, stamp: str) -> bool:
@@ -134,7 +142,7 @@ def _run_parallel(jobs: Dict[str, Tuple[List, Path]], iters_each: int, poll_s: f
     start = time.time() - 1.0
     procs = {}
     for what, (cmd, run_dir) in jobs.items():
-        print("$ " + " ".join(shlex.quote(str(c)) for c in cmd), flush=True)
+        print("$ " + _command_text(cmd), flush=True)
         env = {**child_env(), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "TQDM_DISABLE": "1"}
         procs[what] = (subprocess.Popen([str(c) for c in cmd], cwd=str(REPO), env=env), run_dir)
     failed = None
@@ -152,12 +160,7 @@ def _run_parallel(jobs: Dict[str, Tuple[List, Path]], iters_each: int, poll_s: f
                 proc.terminate()
                 proc.wait()
         proc, run_dir = procs[failed]
-        log = _newest_log(run_dir, start) if run_dir.is_dir() else None
-        if log is not None:
-            _print_log_tail(log)
-        raise QuickstartError(f"{failed} failed (exit status {proc.returncode})"
-                              + (f"; full log {log}" if log is not None else "") + "; command: "
-                              + " ".join(shlex.quote(str(c)) for c in jobs[failed][0]))
+        raise _failed(failed, proc.returncode, jobs[failed][0], run_dir, start)
 
 
 def _fmt(seconds: float) -> str:
@@ -268,9 +271,9 @@ class Quickstart:
     def pretrained_ckpt(self) -> Path:
         if self.args.pretrain:
             return _last_ckpt(self.pre_dir, self.args.pretrain_epochs)
-        return Path(self.args.pretrained_ckpt).resolve() if Path(self.args.pretrained_ckpt).is_absolute() \
-            else (REPO / self.args.pretrained_ckpt if (REPO / self.args.pretrained_ckpt).is_file()
-                  else Path(self.args.pretrained_ckpt).resolve())
+        given = Path(self.args.pretrained_ckpt)
+        in_repo = REPO / given  # the default (model_zoo/...) is relative to the checkout, any cwd
+        return in_repo if not given.is_absolute() and in_repo.is_file() else given.resolve()
 
     # -- stages
     def stages(self) -> List[Stage]:

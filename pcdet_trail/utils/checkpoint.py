@@ -89,10 +89,15 @@ def checkpoint_state(model: Optional[torch.nn.Module] = None, optimizer: Optiona
 def save_checkpoint(state: dict, filename: Union[str, Path] = "checkpoint") -> Path:
     """Write `<filename>.pth` atomically; returns the path written."""
     path = Path(f"{filename}.pth")
+    atomic_write_bytes(path, _serialized(state))
+    return path
+
+
+def _serialized(state: dict) -> bytes:
+    """`state` as OpenPCDet writes it: legacy (non-zip) torch pickle of plain values and tensors."""
     buffer = io.BytesIO()
     torch.save(_plain(state), buffer, _use_new_zipfile_serialization=False)
-    atomic_write_bytes(path, buffer.getvalue())
-    return path
+    return buffer.getvalue()
 
 
 def _xz_payload(path: Path) -> io.BytesIO:
@@ -110,9 +115,7 @@ def save_compressed_checkpoint(state: dict, path: PathLike) -> Path:
     path = Path(path)
     if not path.name.endswith(XZ_SUFFIX):
         raise CheckpointError(f"{path}: a compressed checkpoint's name ends with {XZ_SUFFIX}")
-    buffer = io.BytesIO()
-    torch.save(_plain(state), buffer, _use_new_zipfile_serialization=False)
-    atomic_write_bytes(path, lzma.compress(buffer.getvalue(), format=lzma.FORMAT_XZ, filters=XZ_FILTERS))
+    atomic_write_bytes(path, lzma.compress(_serialized(state), format=lzma.FORMAT_XZ, filters=XZ_FILTERS))
     return path
 
 
