@@ -93,6 +93,9 @@ VARIANTS: Dict[str, Optional[List[str]]] = {
     "trail_k10": ["MODEL.TRAIL.DESCRIPTOR.K", "10"],
     "trail_single_head": ["MODEL.TRAIL.MAE.NUM_HEADS", "1"],
     "trail_r_trail": ["MODEL.TRAIL.DESCRIPTOR.RING_RESTRICTED", "True"],
+    # the TraIL over (nearly) the whole ball: up to 256 of its points from a pool holding every point of the view,
+    # instead of the 16 neighbour slots (a random 16-subset of the ball, different in each view)
+    "trail_ball256": ["MODEL.TRAIL.NEIGHBOUR_POOL", "16384", "MODEL.TRAIL.DESCRIPTOR.NSAMPLE", "256"],
 }
 # Rough seconds per training step (batch 2) on 2 idle cores, for the time estimate printed before a run:
 # SECOND-tiny ~1 s (0.7 steps/s per job with --jobs 2); PointRCNN-tiny ~0.55 s (0.67-0.77 s per step per job at
@@ -109,20 +112,27 @@ PARALLEL_SPEEDUP = 1.5
 # augmentation keys; DROPOUT and MAX_POINTS stay the cfg's). `translate` (the default, as the TrailPretrain cfgs
 # ship since the 20 % benchmark chose it): a shift per view only, which leaves every object's heading and size
 # as it was (the features are asked to agree across views, so whatever differs between the views is what they
-# learn to ignore); `paper`: the paper's flips, [-pi, pi] rotation and [0.5, 1.5] scaling
+# learn to ignore); `paper`: the paper's flips, [-pi, pi] rotation and [0.5, 1.5] scaling. Two strengths between
+# them (the view-strength diagnostic of BENCHMARKS.md): `mild`, the shift plus U[-pi/8, pi/8] rotation and U[0.9, 1.1]
+# scaling per view (no flips); `translate_drop`, the shift with half of the non-reserved points dropped per view
+# (DROPOUT 0.5 instead of the cfg's 0.1: a density change, which keeps heading and size)
+_SHIFT_ONLY = {"FLIP_X": False, "FLIP_Y": False, "ROT_RANGE": [0.0, 0.0], "SCALE_RANGE": [1.0, 1.0],
+               "TRANSLATE_STD": [2.0, 2.0, 0.2]}
 VIEWS = {"paper": {"FLIP_X": True, "FLIP_Y": True, "ROT_RANGE": [-3.14159265, 3.14159265], "SCALE_RANGE": [0.5, 1.5]},
-         "translate": {"FLIP_X": False, "FLIP_Y": False, "ROT_RANGE": [0.0, 0.0], "SCALE_RANGE": [1.0, 1.0],
-                       "TRANSLATE_STD": [2.0, 2.0, 0.2]}}
+         "translate": dict(_SHIFT_ONLY),
+         "mild": {**_SHIFT_ONLY, "ROT_RANGE": [-0.39269908, 0.39269908], "SCALE_RANGE": [0.9, 1.1]},
+         "translate_drop": {**_SHIFT_ONLY, "DROPOUT": 0.5}}
 VIEW_AUG_KEYS = ("FLIP_X", "FLIP_Y", "ROT_RANGE", "SCALE_RANGE", "TRANSLATE_STD")  # what --views replaces
 KITTI_SENSOR_HEIGHT = 1.73  # KITTI's Velodyne above the road (m); Waymo's vehicle frame has the road at z = 0
 UNLABELED_KITTI_SEED = 7  # --pretrain_data kitti: another simulator seed than the fine-tuning set (0)
 MAIN_VARIANTS = ("scratch", "proposalcontrast", "trail")
 ABLATION_VARIANTS = ("trail_k5", "trail", "trail_k10", "trail_single_head", "trail_r_trail")
+EXTRA_VARIANTS = ("trail_ball256",)  # not in the paper's Table 3: run with --variants, reported beside the ablations
 PAIRS = (("trail", "scratch"), ("proposalcontrast", "scratch"), ("trail", "proposalcontrast"))  # paired differences
 LABELS = {"scratch": "Scratch", "proposalcontrast": "ProposalContrast (its encoder, TraIL off)",
           "trail": "TraIL-Det (k=7)",
           "trail_k5": "TraIL-Det k=5", "trail_k10": "TraIL-Det k=10", "trail_single_head": "TraIL-Det, 1 head",
-          "trail_r_trail": "TraIL-Det, R-TraIL"}
+          "trail_r_trail": "TraIL-Det, R-TraIL", "trail_ball256": "TraIL-Det, TraIL over 256 ball points"}
 
 
 @dataclass
@@ -628,7 +638,7 @@ def _saved_axes(path: Path, figsize: Tuple[float, float]):
 
 def _table3_variants(by_variant: Dict) -> List[str]:
     """The variants with 20 % results in Table-3 order: scratch, TraIL off, then the TraIL-Det axes."""
-    order = ("scratch", "proposalcontrast") + ABLATION_VARIANTS
+    order = ("scratch", "proposalcontrast") + ABLATION_VARIANTS + EXTRA_VARIANTS
     return [v for v in order if by_variant.get(v, {}).get(0.2)]
 
 
@@ -808,7 +818,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
                         "shifted by +1.7 m (the earlier rows)")
     p.add_argument("--views", choices=sorted(VIEWS), default="translate",
                    help="per-view augmentation of the pre-training: a shift per view only (default, as the "
-                        "TrailPretrain cfgs ship) or the paper's (flips, rotation, scaling)")
+                        "TrailPretrain cfgs ship), the paper's (flips, rotation, scaling), or between them: mild "
+                        "(shift, +-pi/8 rotation, [0.9, 1.1] scaling), translate_drop (shift, 50 %% point dropout)")
     p.add_argument("--pretrain_voxels", choices=("finetune", "cfg"), default="finetune",
                    help="pre-training voxel size / voxel cap / sampled points: the fine-tuning cfg's (default) or the "
                         "pre-training cfg's own (second_tiny_kitti.yaml: 0.2 m x/y voxels)")
@@ -817,8 +828,9 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
                         "(their own run folders; scratch unscaled unless --scale_scratch); 0 freezes them")
     p.add_argument("--scale_scratch", action="store_true",
                    help="with --backbone_lr_scale: scratch's backbone modules at the same scale (the control)")
-    p.add_argument("--variants", nargs="+", default=list(MAIN_VARIANTS), choices=list(MAIN_VARIANTS),
-                   help="main variants to run (default all three)")
+    p.add_argument("--variants", nargs="+", default=list(MAIN_VARIANTS), choices=list(VARIANTS),
+                   help="variants to run at every ratio (default the three main ones; a Table-3 variant here runs "
+                        "without the other ablations, e.g. --variants trail_ball256 --ablations)")
     p.add_argument("--workers", type=int, default=0)
     p.add_argument("--benchmarks_md", default=None,
                    help="markdown file appended to (default BENCHMARKS.md; --smoke: <out>/BENCHMARKS.md)")

@@ -296,6 +296,11 @@ def test_pretraining_sets_alignment_and_views(tmp_path):
     assert paper["ROT_RANGE"] == pytest.approx([-3.14159265, 3.14159265]) and paper["SCALE_RANGE"] == [0.5, 1.5]
     assert paper["FLIP_X"] and paper["FLIP_Y"] and "TRANSLATE_STD" not in paper  # as the earlier rows ran
     assert paper["DROPOUT"] == shifted["DROPOUT"] and paper["MAX_POINTS"] == 20000
+    mild = data_cfg("--views", "mild")["TRAIL_VIEWS"]["VIEW_AUG"]  # the view-strength diagnostic's middle points
+    assert mild["ROT_RANGE"] == pytest.approx([-0.39269908, 0.39269908]) and mild["SCALE_RANGE"] == [0.9, 1.1]
+    assert not mild["FLIP_X"] and mild["TRANSLATE_STD"] == [2.0, 2.0, 0.2] and mild["DROPOUT"] == shifted["DROPOUT"]
+    dropped = data_cfg("--views", "translate_drop")["TRAIL_VIEWS"]["VIEW_AUG"]
+    assert dropped == {**shifted, "DROPOUT": 0.5} and shifted["DROPOUT"] == 0.1
     bench = le.Benchmark(le.parse_args(["--out", str(tmp_path), "--dry_run", "--pretrain_data", "kitti"]))
     assert bench.pretrain_root.name == "sim_kitti_unlabeled" and bench.pretrain_cfg("second").name == \
         "second_trail_kitti.yaml"
@@ -414,3 +419,16 @@ def test_every_variant_and_view_setting_applies_to_the_shipped_pretraining_cfgs(
         cfg = cfg_from_yaml_file(pretrain_cfg, EasyDict())
         view_aug = cfg.DATA_CONFIG.TRAIL_VIEWS.VIEW_AUG
         assert set(keys) <= set(view_aug) | {"TRANSLATE_STD"}, views
+
+
+def test_an_extra_variant_runs_alone_with_its_overrides(tmp_path):
+    """`--variants trail_ball256 --ablations`: that variant's fine-tunes and pre-training only, with the TraIL over up
+    to 256 ball points from a pool of every point (DESCRIPTOR.NSAMPLE, NEIGHBOUR_POOL)."""
+    bench = le.Benchmark(le.parse_args(["--out", str(tmp_path), "--dry_run", "--variants", "trail_ball256",
+                                        "--ablations", "--ratios", "0.2", "--seeds", "0", "1"]))
+    assert bench.finetune_runs("second") == [("trail_ball256", 0.2, 0), ("trail_ball256", 0.2, 1)]
+    assert bench.pretrain_variants("second") == ["trail_ball256"]
+    sets = le.VARIANTS["trail_ball256"]
+    assert dict(zip(sets[::2], sets[1::2])) == {"MODEL.TRAIL.NEIGHBOUR_POOL": "16384",
+                                                "MODEL.TRAIL.DESCRIPTOR.NSAMPLE": "256"}
+    assert "trail_ball256" not in le.parse_args(["--out", str(tmp_path)]).ablations  # not a Table-3 default

@@ -163,6 +163,36 @@ def test_bad_trail_cfg_is_a_one_line_error(tiny_batch):
         build_network(model_cfg, 3, dataset)
 
 
+def test_descriptor_nsample_computes_the_trail_over_a_larger_ball_sample(tiny_batch):
+    """DESCRIPTOR.NSAMPLE: a second ball query of K_t points, whose lexsorted TraIL is resized to (NSAMPLE, W)."""
+    from pcdet_trail.trail.descriptor import trail_descriptor
+
+    cfg, dataset, batch = tiny_batch
+    model_cfg = copy.deepcopy(cfg.MODEL)
+    model_cfg.TRAIL.DESCRIPTOR.NSAMPLE = 64
+    model = build_network(model_cfg, len(cfg.CLASS_NAMES), dataset)
+    model.eval()
+    with torch.no_grad():
+        torch.manual_seed(0)
+        batch_dict = model.run_backbone(_copy(batch))
+        group = model.group(batch_dict)
+        rows, centre = model.trail_rows(group)
+        batch_size, num = group["centers"].shape[:2]
+        assert group["trail_points"].shape == (batch_size, num, 64, 3) and rows.shape == (batch_size, num, 16, 7)
+        expected = trail_descriptor(group["trail_points"].reshape(-1, 64, 3), group["trail_valid"].reshape(-1, 64),
+                                    k=7, out_size=(16, 7), radius=1.0).reshape(rows.shape)
+        assert torch.allclose(rows, expected) and torch.allclose(centre, rows.mean(dim=2))
+        slots = trail_descriptor(group["neighbours"].reshape(-1, 16, 3), group["valid"].reshape(-1, 16), k=7,
+                                 out_size=(16, 7)).reshape(rows.shape)
+        fuller = group["trail_valid"].sum(-1) > group["valid"].sum(-1)  # balls holding more than 16 points
+        assert fuller.any() and not torch.allclose(rows[fuller], slots[fuller])
+        ret, _, _ = model(_copy(batch))
+    assert torch.isfinite(ret["loss"])
+    model_cfg.TRAIL.DESCRIPTOR.LEXSORT = False  # slot-aligned rows need the TraIL over the slots themselves
+    with pytest.raises(ConfigError, match="DESCRIPTOR.NSAMPLE: expected an int >= 2 \\(and LEXSORT True"):
+        build_network(model_cfg, 3, dataset)
+
+
 def test_point_backbone_variant_runs(kitti_root):
     """PointRCNN's PointNet2MSG as the backbone: features at centres / neighbours by 3-NN interpolation."""
     cfg = load_cfg(ROOT_DIR / "cfgs" / "trail_models" / "pointrcnn_kitti.yaml")

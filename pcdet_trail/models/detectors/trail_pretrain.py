@@ -20,7 +20,8 @@ IPD + ICS losses. `MODEL.TRAIL` keys (defaults in `TrailPretrainConfig`):
     DESCRIPTOR: {ENABLED True (False = ProposalContrast-style baseline, backbone features only), K 7,
                  LEXSORT True, NORMALIZE none, RING_RESTRICTED False (R-TraIL), NUM_BEAMS 64, RESIZE [16, 7],
                  CENTER_ROW mean (mean of the rows | first: row 0 of the ball, usually the centre's own row;
-                 point-aligned without lexsort)},
+                 point-aligned without lexsort), NSAMPLE null (points of the ball the TraIL is computed over, by
+                 a second ball query; null: the NSAMPLE neighbour slots; its valid rows are resized to RESIZE)},
     MAE: {D_MODEL null (= the width of P*, no input projection), ATTN_CHANNELS null (Q/K/V width D, = D_MODEL; the
           shipped cfgs use 128, ProposalContrast's encoder width C/4), NUM_LAYERS 3, NUM_HEADS 4 (1 = multi-head off), FFN_CHANNELS null
           (= 2 D_MODEL), DROPOUT 0.0, RELATIVE_TO input (x_n - x_c of the input | layer: of each layer's query)},
@@ -56,7 +57,8 @@ from .detector3d_template import Detector3DTemplate
 
 _BLOCK_KEYS = {
     "": {"NSAMPLE", "RADIUS", "NEIGHBOUR_POOL", "ENCODER", "DESCRIPTOR", "MAE", "HEAD", "LOSS"},
-    "DESCRIPTOR": {"ENABLED", "K", "LEXSORT", "NORMALIZE", "RING_RESTRICTED", "NUM_BEAMS", "RESIZE", "CENTER_ROW"},
+    "DESCRIPTOR": {"ENABLED", "K", "LEXSORT", "NORMALIZE", "RING_RESTRICTED", "NUM_BEAMS", "RESIZE", "CENTER_ROW",
+                   "NSAMPLE"},
     "MAE": {"D_MODEL", "ATTN_CHANNELS", "NUM_LAYERS", "NUM_HEADS", "FFN_CHANNELS", "DROPOUT", "RELATIVE_TO"},
     "HEAD": {"HIDDEN", "EMBED", "NUM_PROTOTYPES"},
     "LOSS": {"ALPHA", "BETA", "TEMPERATURE", "EPSILON", "ITERATIONS", "ICS_TEMPERATURE", "IPD_FORM"},
@@ -86,6 +88,7 @@ class TrailPretrainConfig:
     num_beams: int = 64
     resize: Tuple[int, int] = (16, 7)
     center_row: str = "mean"
+    desc_nsample: Optional[int] = None  # points of the ball the TraIL is computed over (None: the NSAMPLE slots)
     mae: Dict[str, Any] = field(default_factory=dict)
     head: Dict[str, Any] = field(default_factory=dict)
     loss: Dict[str, Any] = field(default_factory=dict)
@@ -102,6 +105,7 @@ class TrailPretrainConfig:
                   num_beams=int(desc.get("NUM_BEAMS", 64)),
                   resize=tuple(int(x) for x in desc.get("RESIZE", (16, 7))),
                   center_row=str(desc.get("CENTER_ROW", "mean")),
+                  desc_nsample=None if desc.get("NSAMPLE") is None else int(desc["NSAMPLE"]),
                   mae=_block(top.get("MAE"), "MAE"), head=_block(top.get("HEAD"), "HEAD"),
                   loss=_block(top.get("LOSS"), "LOSS"))
         if len(out.resize) != 2 or out.resize[0] != out.nsample:
@@ -111,6 +115,11 @@ class TrailPretrainConfig:
             raise ConfigError(f"MODEL.TRAIL.ENCODER: expected one of {list(ENCODERS)}, got {out.encoder!r}")
         if out.center_row not in ("mean", "first"):
             raise ConfigError(f"MODEL.TRAIL.DESCRIPTOR.CENTER_ROW: expected 'mean' or 'first', got {out.center_row!r}")
+        if out.desc_nsample is not None and (out.desc_nsample < 2 or (out.desc_nsample != out.nsample
+                                                                       and not out.lexsort)):
+            raise ConfigError(f"MODEL.TRAIL.DESCRIPTOR.NSAMPLE: expected an int >= 2 (and LEXSORT True when it differs "
+                              f"from NSAMPLE={out.nsample}: the rows are then rank-aligned, not slot-aligned), got "
+                              f"{out.desc_nsample} with LEXSORT {out.lexsort}")
         if out.nsample < 2 or out.radius <= 0:
             raise ConfigError(f"MODEL.TRAIL: expected NSAMPLE >= 2 and RADIUS > 0, got {out.nsample}, {out.radius}")
         return out
@@ -195,8 +204,15 @@ class TrailPretrain(Detector3DTemplate):
         pool_xyz, _ = proposals.neighbour_pool(batch_dict["points"], batch_size, self.trail_cfg.neighbour_pool,
                                                centers)
         idx, valid = proposals.group_proposals(pool_xyz, centers, self.trail_cfg.radius, self.trail_cfg.nsample)
-        return {"centers": centers, "pool_xyz": pool_xyz, "idx": idx, "valid": valid,
-                "neighbours": proposals.gather_points(pool_xyz, idx)}
+        group = {"centers": centers, "pool_xyz": pool_xyz, "idx": idx, "valid": valid,
+                 "neighbours": proposals.gather_points(pool_xyz, idx)}
+        desc_nsample = self.trail_cfg.desc_nsample
+        if self.trail_cfg.use_trail and desc_nsample not in (None, self.trail_cfg.nsample):
+            # the TraIL's own, larger sample of the ball: the first K_t points of a random pool are a random
+            # subset, and the PDD of 16 of them changes from view to view (benchmarks/pretext_shortcut.py)
+            t_idx, t_valid = proposals.group_proposals(pool_xyz, centers, self.trail_cfg.radius, desc_nsample)
+            group.update(trail_idx=t_idx, trail_valid=t_valid, trail_points=proposals.gather_points(pool_xyz, t_idx))
+        return group
 
     def sample_features(self, batch_dict: dict, xyz: torch.Tensor) -> torch.Tensor:
         """Backbone features at xyz (B, Q, 3) -> (B, Q, C)."""
@@ -208,18 +224,21 @@ class TrailPretrain(Detector3DTemplate):
         return point_feature_interpolate(batch_dict["point_coords"], batch_dict["point_features"], xyz)
 
     def trail_rows(self, group: Dict[str, torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
-        """TraIL of each ball: rows (B, N, K, W_t) aligned with the K neighbour slots, centre row (B, N, W_t)."""
+        """TraIL of each ball: rows (B, N, K, W_t) aligned with the K neighbour slots (rank-aligned with lexsort),
+        centre row (B, N, W_t). Computed over the K slots, or over DESCRIPTOR.NSAMPLE points of the ball."""
         cfg = self.trail_cfg
         batch, num, nsample, _ = group["neighbours"].shape
+        points, valid, idx = (group.get("trail_points", group["neighbours"]), group.get("trail_valid", group["valid"]),
+                              group.get("trail_idx", group["idx"]))  # (B, N, K_t, 3), (B, N, K_t), (B, N, K_t)
+        sample = points.shape[2]  # K_t
         ring_ids = None
         if cfg.ring_restricted:  # rings over each view's neighbour pool (its centres + a random point subset)
             rings = torch.stack([ring_index(frame, num_beams=cfg.num_beams) for frame in group["pool_xyz"]])
-            ring_ids = torch.gather(rings, 1, group["idx"].reshape(batch, -1)).reshape(batch * num, nsample)
+            ring_ids = torch.gather(rings, 1, idx.reshape(batch, -1)).reshape(batch * num, sample)
         with torch.no_grad():  # with lexsort, the valid rows are stretched to RESIZE[0] (rank-aligned rows)
-            trail = trail_descriptor(group["neighbours"].reshape(batch * num, nsample, 3),
-                                     group["valid"].reshape(batch * num, nsample), k=cfg.k, lexsort=cfg.lexsort,
-                                     normalize=cfg.normalize, ring_ids=ring_ids, out_size=cfg.resize,
-                                     radius=cfg.radius)  # (B*N, K, W_t)
+            trail = trail_descriptor(points.reshape(batch * num, sample, 3), valid.reshape(batch * num, sample),
+                                     k=cfg.k, lexsort=cfg.lexsort, normalize=cfg.normalize, ring_ids=ring_ids,
+                                     out_size=cfg.resize, radius=cfg.radius)  # (B*N, K, W_t)
             trail = trail.reshape(batch, num, nsample, cfg.resize[1])
         centre = trail.mean(dim=2) if cfg.center_row == "mean" else trail[:, :, 0]
         return trail, centre
