@@ -109,7 +109,7 @@ CORES = os.cpu_count() or 1
 # throughput of 2 single-threaded jobs over one 2-thread job (the numba sparse kernels are serial)
 PARALLEL_SPEEDUP = 1.5
 # --views: per-view augmentation of the pre-training (they replace the cfg's DATA_CONFIG.TRAIL_VIEWS.VIEW_AUG
-# augmentation keys; DROPOUT and MAX_POINTS stay the cfg's). `translate` (the default, as the TrailPretrain cfgs
+# augmentation keys; DROPOUT and MAX_POINTS stay the cfg's unless the setting names them). `translate` (the default, as the TrailPretrain cfgs
 # ship since the 20 % benchmark chose it): a shift per view only, which leaves every object's heading and size
 # as it was (the features are asked to agree across views, so whatever differs between the views is what they
 # learn to ignore); `paper`: the paper's flips, [-pi, pi] rotation and [0.5, 1.5] scaling. Two strengths between

@@ -32,7 +32,7 @@ import json
 import logging
 import sys
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -90,14 +90,14 @@ def ipd_accuracy(model, batch: dict, ablation: str, seed: int) -> Dict[str, floa
     return out
 
 
-def collect_batches(cfg, num_batches: int, seed: int) -> List[dict]:
+def collect_batches(cfg, num_batches: int, seed: int) -> Tuple[List[dict], object]:
     """`num_batches` training batches of the pre-training cfg (paired views), made once with fixed seeds."""
     from pcdet_trail.datasets import build_dataloader
     from pcdet_trail.models import load_data_to_device
 
     np.random.seed(seed)
     torch.manual_seed(seed)
-    dataset, loader, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=2, dist=False, workers=0,
+    dataset, _, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=2, dist=False, workers=0,
                                           training=True, logger=logging.getLogger("pcdet_trail.shortcut"))
     batches = []
     for i in range(num_batches):
@@ -161,7 +161,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if len(cfg_files) != len(args.ckpt) or len(names) != len(args.ckpt):
         raise SystemExit("pretext_shortcut: error: expected one --cfg_file (or one per --ckpt) and one --names "
                          "per --ckpt")
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     results = {}
     for cfg_file, ckpt, name in zip(cfg_files, args.ckpt, names):
         cfg = cfg_from_yaml_file(cfg_file, EasyDict())

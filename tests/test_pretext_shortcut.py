@@ -100,7 +100,7 @@ def test_permute_view2_reorders_view_two_rows_only():
         assert sorted(out[b].tolist()) == sorted(tensor[b].tolist())  # a permutation, nothing lost
 
 
-def test_cli_rejects_mismatched_names(tmp_path):
+def test_cli_rejects_mismatched_names():
     with pytest.raises(SystemExit, match="one --names per --ckpt"):
         shortcut.main(["--cfg_file", "a.yaml", "--ckpt", "x.pth", "y.pth", "--names", "only-one"])
 
