@@ -67,6 +67,21 @@ def paired_difference(group: Dict[int, Dict[str, float]], reference: Dict[int, D
     return float(diffs.mean()), se, int((diffs > 0).sum()), len(diffs)
 
 
+def interval95(mean: float, se: float, n: int) -> Tuple[float, float]:
+    """The two-sided 95 % Student-t interval of a mean of n paired differences with standard error se."""
+    from scipy.stats import t
+
+    half = float(t.ppf(0.975, n - 1)) * se
+    return mean - half, mean + half
+
+
+def _interval(diff: Optional[Tuple[float, float, int, int]]) -> str:
+    if diff is None or diff[3] < 2:
+        return "—"
+    lo, hi = interval95(diff[0], diff[1], diff[3])
+    return f"[{lo:+.2f}, {hi:+.2f}]"
+
+
 def _mean_std(values: List[float]) -> str:
     if not values:
         return "n/a"
@@ -79,7 +94,7 @@ def table(results: Dict[str, Dict[int, Dict[str, float]]], seeds: Sequence[int])
     labels = list(results)
     reference = results[labels[0]]
     lines = ["| setting | " + " | ".join(f"seed {s}" for s in seeds) + " | mean ± std | Car | Ped | Cyc | "
-             f"− {labels[0]} (paired, ± SE) |", "|---|" + "---:|" * (len(seeds) + 5)]
+             f"− {labels[0]} (paired, ± SE) | 95 % interval |", "|---|" + "---:|" * (len(seeds) + 6)]
     for label in labels:
         runs = results[label]
         cells = [f"{runs[s]['mAP']:.2f}" if s in runs else "—" for s in seeds]
@@ -88,7 +103,7 @@ def table(results: Dict[str, Dict[int, Dict[str, float]]], seeds: Sequence[int])
         diff_text = "—" if diff is None else (f"{diff[0]:+.2f} ± {diff[1]:.2f} (above in {diff[2]}/{diff[3]})"
                                                if diff[3] > 1 else f"{diff[0]:+.2f} (n=1)")
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {_mean_std([r['mAP'] for r in runs.values()])} | "
-                     + " | ".join(per_class) + f" | {diff_text} |")
+                     + " | ".join(per_class) + f" | {diff_text} | {_interval(diff)} |")
     return "\n".join(lines)
 
 

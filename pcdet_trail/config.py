@@ -31,6 +31,7 @@ OPTIONAL_KEYS = {
     "DATA_CONFIG.TRAIL_VIEWS.ENABLED": True,
     "OPTIMIZATION.SKIP_NONFINITE_LOSS": False,
     "OPTIMIZATION.FIND_UNUSED_PARAMETERS": False,
+    "OPTIMIZATION.EMA_DECAY": 0.0,  # a weight average saved beside each checkpoint (engine/ema.py); 0: off
     "OPTIMIZATION.LR_SCALE": {},  # --set OPTIMIZATION.LR_SCALE backbone_3d:0.1,backbone_2d:0.1
     "MODEL.TRAIL.ENCODER": "mae",  # TraIL-Det cfgs older than the key: --set MODEL.TRAIL.ENCODER proposalcontrast
 }

@@ -51,7 +51,8 @@ def test_table_pairs_by_seed_against_the_first_group(tmp_path, capsys):
     assert rows["scratch"][:3] == ["13.00", "17.00", "12.00"]  # (car + ped + 0) / 3
     assert rows["TraIL-Det"][:3] == ["15.00", "19.00", "—"]
     # per-seed differences +2 and +2 (seeds 0, 1): mean +2.00, standard error 0, above in 2 of 2
-    assert rows["TraIL-Det"][-1] == "+2.00 ± 0.00 (above in 2/2)"
+    assert rows["TraIL-Det"][-2] == "+2.00 ± 0.00 (above in 2/2)"
+    assert rows["TraIL-Det"][-1] == "[+2.00, +2.00]" and rows["scratch"][-1] == "—"  # SE 0: a point interval
     assert rows["TraIL-Det"][4:7] == ["34.50", "16.50", "0.00"]  # per-class means
     assert png.is_file() and png.stat().st_size > 1000 and not list(tmp_path.glob("*.tmp.png"))
 
@@ -62,6 +63,8 @@ def test_standard_error_of_the_paired_differences():
     mean, se, above, n = pr.paired_difference(group, ref)
     assert (mean, above, n) == (1.0, 2, 3)
     assert se == pytest.approx(2.0 / 3 ** 0.5)  # std (ddof 1) of +1, +3, -1 is 2
+    lo, hi = pr.interval95(mean, se, n)
+    assert hi - mean == pytest.approx(4.302653 * se, rel=1e-5) and mean - lo == pytest.approx(hi - mean)  # t(0.975, 2)
 
 
 def test_a_group_without_runs_or_without_seed_placeholder_is_one_error(tmp_path):

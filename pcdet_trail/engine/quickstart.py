@@ -68,6 +68,20 @@ CHILD_CONSOLE_LEVEL = "WARNING"  # the stages' consoles; cfg dumps, per-iteratio
 LOG_TAIL_LINES = 20  # printed from a failed run's log file: what it did before the error
 
 
+def campaign_lines(results: Optional[Path] = None) -> List[str]:
+    """The benchmark's protocol-v2 figures (benchmarks/results/v2, `python -m benchmarks.campaign`), when this is
+    a checkout that holds them; [] otherwise."""
+    results = Path(results) if results is not None else REPO / "benchmarks" / "results"
+    if not (REPO / "benchmarks" / "campaign").is_dir():
+        return []
+    if str(REPO) not in sys.path:
+        sys.path.insert(0, str(REPO))
+    from benchmarks.campaign.report import headline
+    from benchmarks.campaign.store import ResultStore
+
+    return headline(ResultStore(results), "v2")
+
+
 class QuickstartError(PcdetTrailError):
     """A stage failed or a required file is missing (one line, exit status 1)."""
 
@@ -413,7 +427,7 @@ class Quickstart:
         summary = {name: {"moderate_mAP_R40": moderate_mean(t), "AP_R40": {f"{c}/{d}": v for (c, d), v in t.items()}}
                    for name, t in tables.items()}
         (self.out / "results.json").write_text(json.dumps(summary, indent=2))
-        for line in self.benchmark_lines():
+        for line in self.benchmark_lines() + campaign_lines():
             print(line, flush=True)
         for path in self.save_pngs(tables, annos, names):
             print(f"saved {path}")

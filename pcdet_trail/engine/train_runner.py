@@ -12,6 +12,7 @@ import torch
 from pcdet_trail.datasets import build_dataloader
 from pcdet_trail.engine import dist as dist_utils
 from pcdet_trail.engine.amp import log_once, resolve_amp
+from pcdet_trail.engine.ema import build_ema, ema_dir_of
 from pcdet_trail.engine.eval_utils import repeat_eval_ckpt
 from pcdet_trail.engine.experiment import (RunContext, copy_cfg_file, experiment_dir, log_run_header, make_logger,
                                            per_process_batch_size, require_file, setup_run, timestamp)
@@ -78,6 +79,11 @@ def _evaluate_after_training(model: torch.nn.Module, cfg: Any, args: argparse.Na
     results = repeat_eval_ckpt(dist_utils.unwrap_model(model), test_loader, eval_args,
                                output_dir / "eval" / "eval_with_train", logger, ckpt_dir,
                                dist_test=ctx.distributed, cfg=cfg)
+    if ema_dir_of(ckpt_dir).is_dir():  # OPTIMIZATION.EMA_DECAY: the weight averages, the same epochs
+        logger.info(f"evaluating the weight averages of {ema_dir_of(ckpt_dir)} (OPTIMIZATION.EMA_DECAY)")
+        results.update({f"ema_{k}": v for k, v in repeat_eval_ckpt(
+            dist_utils.unwrap_model(model), test_loader, eval_args, output_dir / "eval" / "eval_with_train_ema",
+            logger, ema_dir_of(ckpt_dir), dist_test=ctx.distributed, cfg=cfg).items()})
     logger.info(f"**********************End evaluation {cfg.EXP_GROUP_PATH}/{cfg.TAG}({args.extra_tag})"
                 f"**********************")
     return results
@@ -119,6 +125,7 @@ def main(args: argparse.Namespace, cfg: Any) -> Dict[str, Any]:
         if frozen:
             logger.info(f"OPTIMIZATION.LR_SCALE: {frozen} parameter tensors at 0 x LR frozen (no gradient computed)")
     start_iter, start_epoch = _load_weights(model, optimizer, args, ckpt_dir, ctx, logger)
+    ema = build_ema(model, cfg.OPTIMIZATION, ckpt_dir, start_epoch, logger) if ctx.rank == 0 else None
     model.train()  # before DDP, to support fixed parameters
     if ctx.distributed:
         model = dist_utils.wrap_ddp(model, ctx.device, cfg.OPTIMIZATION.get("FIND_UNUSED_PARAMETERS", False))
@@ -135,7 +142,7 @@ def main(args: argparse.Namespace, cfg: Any) -> Dict[str, Any]:
         ckpt_save_time_interval=args.ckpt_save_time_interval,
         merge_all_iters_to_one_epoch=args.merge_all_iters_to_one_epoch, use_amp=args.use_amp,
         use_logger_to_record=not args.use_tqdm_to_record, logger_iter_interval=args.logger_iter_interval,
-        show_gpu_stat=not args.wo_gpu_stat, stats=stats)
+        show_gpu_stat=not args.wo_gpu_stat, stats=stats, ema=ema)
     accumulated_iter = train_model(model, optimizer, train_loader, _model_func(), lr_scheduler, settings,
                                    start_epoch=start_epoch, total_epochs=args.epochs, start_iter=start_iter,
                                    train_sampler=train_sampler, lr_warmup_scheduler=lr_warmup_scheduler)

@@ -21,6 +21,7 @@ from torch.nn.utils import clip_grad_norm_
 
 from pcdet_trail.engine import dist as dist_utils
 from pcdet_trail.engine.amp import AmpContext  # noqa: F401  (also imported from here)
+from pcdet_trail.engine.ema import ema_dir_of
 from pcdet_trail.engine.optimization import current_lr
 from pcdet_trail.utils.checkpoint import (LATEST_CKPT_NAME, CheckpointError, checkpoint_state,  # noqa: F401
                                          remove_stale_temp_files, resume_candidates, rotate_checkpoints,
@@ -244,6 +245,7 @@ class TrainSettings:
     logger_iter_interval: int = 50
     show_gpu_stat: bool = False
     stats: Optional[TrainStats] = None
+    ema: Any = None  # a pcdet_trail.engine.ema.WeightEMA (OPTIMIZATION.EMA_DECAY), updated after every step
 
 
 _SETTING_NAMES = {f.name for f in fields(TrainSettings)}
@@ -298,6 +300,8 @@ def train_one_epoch(model: torch.nn.Module, optimizer: Any, train_loader: Iterab
                                             cur_epoch, cur_it, logger)
         if loss is None:
             stats.skipped.append(accumulated_iter)
+        elif opts.ema is not None:
+            opts.ema.update(model)
         accumulated_iter += 1
         now = time.time()
         timings = dist_utils.average_reduce_values([data_timer - end, now - data_timer, now - end], device)
@@ -359,6 +363,11 @@ def train_model(model: torch.nn.Module, optimizer: Any, train_loader: Any, model
                 path = save_epoch_checkpoint(model, optimizer, opts.ckpt_save_dir, trained_epoch, accumulated_iter,
                                              opts.max_ckpt_save_num)
                 logger.info(f"Save checkpoint of epoch {trained_epoch} (iteration {accumulated_iter}) to {path}")
+                if opts.ema is not None:
+                    ema_path = opts.ema.save(ema_dir_of(opts.ckpt_save_dir), trained_epoch, accumulated_iter,
+                                             opts.max_ckpt_save_num)
+                    logger.info(f"Save the weight average (OPTIMIZATION.EMA_DECAY) of epoch {trained_epoch} to "
+                                f"{ema_path}")
             if opts.tb_log is not None and hasattr(opts.tb_log, "flush"):
                 opts.tb_log.flush()
     return accumulated_iter

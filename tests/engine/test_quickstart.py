@@ -222,3 +222,25 @@ def test_the_benchmarks_figures_are_printed_only_for_the_cards_settings(tmp_path
     assert len(Quickstart(parse_args(["--out", str(tmp_path), "--seed", "99"])).benchmark_lines()) == 1
     assert Quickstart(parse_args(["--out", str(tmp_path), "--finetune_iters", "200"])).benchmark_lines() == []
     assert Quickstart(parse_args(["--out", str(tmp_path), "--pretrain"])).benchmark_lines() == []
+
+
+def test_the_protocol_v2_figures_come_from_the_result_files(tmp_path):
+    """The quickstart prints what benchmarks/results/v2 holds: each init's paired difference with its interval,
+    that TraIL-Det is not measured there until it is, and that one run is not the result."""
+    from pcdet_trail.engine.quickstart import campaign_lines
+
+    assert "no finished runs" in campaign_lines(tmp_path)[0]
+    for init, seed, value in [("scratch", 0, 10.0), ("scratch", 1, 12.0), ("supervised", 0, 20.0),
+                              ("supervised", 1, 21.0), ("random_reseed", 0, 10.5), ("random_reseed", 1, 11.0)]:
+        run_id = f"second_{init}_r20_sub{seed}_nui{seed}"
+        metrics = {"mAP_3d_R40": value, "mAP_3d_R11": value, "ap": {}}
+        record = {"schema": 1, "run_id": run_id, "protocol": "v2", "init": init, "ratio": 0.2, "subset_seed": seed,
+                  "nuisance_seed": seed, "metrics": {"final": metrics, "ema": metrics}, "command": "python ...",
+                  "cfg_sha256": "0" * 64, "cpu": "cpu A", "torch": "2.13.0", "threads": 1, "wall_s": 1.0}
+        (tmp_path / "v2").mkdir(exist_ok=True)
+        (tmp_path / "v2" / f"{run_id}.json").write_text(json.dumps(record))
+    text = "\n".join(campaign_lines(tmp_path))
+    assert "scratch 11.00 moderate mAP over 2 seeds" in text
+    assert "Positive control: backbone trained with labels − scratch: +9.50 ± 0.50 SE, 95 % [" in text
+    assert "TraIL-Det has not been measured on protocol v2 yet" in text
+    assert "differ by 1.06 mAP (paired std over 2 seeds)" in text  # std of +0.5 and -1.0

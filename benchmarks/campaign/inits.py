@@ -1,0 +1,122 @@
+"""The initialisations a fine-tuning run starts from, each a backbone checkpoint (or none, for scratch).
+
+* `scratch`: nothing loaded; `scripts/train.py --seed N` initialises every module.
+* `supervised` (the positive control): SECOND-tiny trained *with* labels on the train half of
+  `protocol.pretrain_frames` simulated frames of simulator seed `protocol.pretrain_seed` (the same frames the
+  self-supervised pre-trainings see, labels included), `protocol.pretrain_iters` steps, seed 0; its
+  `backbone_3d` and `backbone_2d` are kept (the modules a TraIL-Det checkpoint transfers), the head dropped.
+* `random_reseed` (the negative control): the same two modules as built by a fresh random initialisation under
+  torch seed 1000 + the run's nuisance seed; the run then differs from scratch of the same seeds only in the
+  backbone's random init. It must sit at scratch within the noise.
+"""
+from __future__ import annotations
+
+import math
+import threading
+from pathlib import Path
+from typing import Callable, Dict, List, Optional
+
+from benchmarks.campaign.plan import RunSpec
+from benchmarks.campaign.protocols import Protocol
+
+TRANSFERRED_MODULES = ("backbone_3d", "backbone_2d")
+RESEED_OFFSET = 1000
+
+
+def kept_state(model_state: Dict, modules=TRANSFERRED_MODULES) -> Dict:
+    return {k: v for k, v in model_state.items() if k.split(".")[0] in modules}
+
+
+def write_backbone(model_state: Dict, out: Path, meta: Dict) -> Path:
+    """An OpenPCDet checkpoint holding only the transferred modules (what `--pretrained_model` loads)."""
+    from pcdet_trail.utils.checkpoint import save_checkpoint
+    from pcdet_trail.version import VERSION_TAG
+
+    state = kept_state(model_state)
+    if not state:
+        raise SystemExit(f"campaign: error: no {' / '.join(TRANSFERRED_MODULES)} weights for {out}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_checkpoint({"epoch": meta.get("epoch"), "it": meta.get("it"), "model_state": state,
+                     "version": VERSION_TAG}, out.with_suffix(""))
+    return out
+
+
+def supervised_train_args(protocol: Protocol, data: Path, out_dir: Path) -> List[str]:
+    """scripts/train.py arguments of the positive control's labelled training."""
+    train_frames = protocol.pretrain_frames // 2
+    epochs = max(1, math.ceil(protocol.pretrain_iters / math.ceil(train_frames / protocol.batch)))
+    return ["--cfg_file", protocol.detector_cfg, "--output_dir", str(out_dir), "--epochs", str(epochs),
+            "--batch_size", str(protocol.batch), "--workers", "0", "--max_ckpt_save_num", "1",
+            "--logger_iter_interval", "50", "--set", "DATA_CONFIG.DATA_PATH", str(data)]
+
+
+def random_backbone_state(cfg_file: str, data: Path, torch_seed: int) -> Dict:
+    """The detector's state_dict as a fresh build under `torch_seed` (dataset built on `data` for the grid)."""
+    import torch
+    from easydict import EasyDict
+
+    from pcdet_trail.config import cfg_from_list, cfg_from_yaml_file
+    from pcdet_trail.datasets import build_dataloader
+    from pcdet_trail.models import build_network
+
+    cfg = cfg_from_yaml_file(cfg_file, EasyDict())
+    cfg_from_list(["DATA_CONFIG.DATA_PATH", str(data)], cfg)
+    dataset, _, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=1, dist=False, workers=0,
+                                     training=False)
+    torch.manual_seed(torch_seed)
+    model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), dataset)
+    return {k: v.detach().cpu() for k, v in model.state_dict().items()}
+
+
+class InitMaker:
+    """Makes (once) and returns the checkpoint an init loads: `make(spec)` -> path or None (scratch)."""
+
+    def __init__(self, work: Path, protocol: Protocol, data_for: Callable[[int, int], Path],
+                 train: Callable[[int, List[str], Path], float]):
+        self.work, self.protocol = Path(work), protocol
+        self.data_for, self.train = data_for, train  # (seed, frames) -> dataset root; (seed, args, log) -> seconds
+        self._lock = threading.Lock()  # parallel runs wait for one maker of a shared init
+
+    def make(self, spec: RunSpec) -> Optional[Path]:
+        with self._lock:
+            return self._make(spec)
+
+    def _make(self, spec: RunSpec) -> Optional[Path]:
+        if spec.init == "scratch":
+            return None
+        if spec.init == "supervised":
+            return self.supervised()
+        if spec.init == "random_reseed":
+            return self.random_reseed(spec.nuisance_seed)
+        raise SystemExit(f"campaign: error: init '{spec.init}' has no maker yet (scratch, supervised, random_reseed)")
+
+    def supervised_dir(self) -> Path:
+        p = self.protocol
+        return self.work / "inits" / f"supervised_s{p.pretrain_seed}_{p.pretrain_frames}_i{p.pretrain_iters}"
+
+    def supervised(self) -> Path:
+        from pcdet_trail.utils.checkpoint import load_checkpoint
+
+        out_dir = self.supervised_dir()
+        backbone = out_dir / "backbone.pth"
+        if backbone.is_file():
+            return backbone
+        data = self.data_for(self.protocol.pretrain_seed, self.protocol.pretrain_frames)
+        args = supervised_train_args(self.protocol, data, out_dir)
+        ckpts = sorted((out_dir / "ckpt").glob("checkpoint_epoch_*.pth"),
+                       key=lambda p: int(p.stem.rsplit("_", 1)[1]))
+        epochs = int(args[args.index("--epochs") + 1])
+        if not ckpts or not ckpts[-1].stem.endswith(f"_{epochs}"):
+            self.train(0, args, out_dir / "run.log")
+            ckpts = [out_dir / "ckpt" / f"checkpoint_epoch_{epochs}.pth"]
+        ckpt = load_checkpoint(ckpts[-1])
+        return write_backbone(ckpt["model_state"], backbone, {"epoch": ckpt.get("epoch"), "it": ckpt.get("it")})
+
+    def random_reseed(self, nuisance_seed: int) -> Path:
+        seed = RESEED_OFFSET + nuisance_seed
+        backbone = self.work / "inits" / f"random_reseed_{seed}" / "backbone.pth"
+        if backbone.is_file():
+            return backbone
+        data = self.data_for(self.protocol.sim_seed, self.protocol.kitti_frames)
+        state = random_backbone_state(self.protocol.detector_cfg, data, seed)
+        return write_backbone(state, backbone, {"epoch": 0, "it": 0})

@@ -1,0 +1,71 @@
+"""The fine-tuning protocols of the label-efficiency campaign, by name.
+
+A protocol fixes everything a run's number depends on except its init, label ratio and two seeds: the simulated
+sets, the schedule and how the result is read off. Runs of different protocols are never pooled.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Dict
+
+
+@dataclass(frozen=True)
+class Protocol:
+    name: str
+    summary: str
+    kitti_frames: int  # simulated KITTI-format frames of simulator seed `sim_seed`: half train, half val
+    finetune_iters: int  # optimiser steps at every label ratio (epochs follow from the labelled frames)
+    sim_seed: int = 0
+    batch: int = 2
+    ema_decay: float = 0.99  # OPTIMIZATION.EMA_DECAY of every fine-tuning (evaluated beside the final weights)
+    kept_checkpoints: int = 5  # the last epoch checkpoints kept (the mean-of-last-K evaluation reads them)
+    pretrain_frames: int = 200  # simulated frames of `pretrain_seed` behind every pre-trained init (train half used)
+    pretrain_seed: int = 7
+    pretrain_iters: int = 400  # steps of the supervised positive control's training
+    detector_cfg: str = "cfgs/kitti_models/second_tiny.yaml"
+
+    @property
+    def train_frames(self) -> int:
+        return self.kitti_frames // 2
+
+    @property
+    def val_frames(self) -> int:
+        return self.kitti_frames - self.kitti_frames // 2
+
+    def labelled_frames(self, ratio: float) -> int:
+        return min(self.train_frames, max(1, round(ratio * self.train_frames)))
+
+    def epochs(self, ratio: float) -> int:
+        """Epochs that give `finetune_iters` steps at `ratio` (the last one may be longer)."""
+        steps_per_epoch = math.ceil(self.labelled_frames(ratio) / self.batch)
+        return max(1, math.ceil(self.finetune_iters / steps_per_epoch))
+
+    def checkpoint_interval(self, ratio: float) -> int:
+        """Epochs between saved checkpoints: the kept ones span about the last 40 % of the schedule, and the
+        last epoch is always one of them (the interval divides the epochs)."""
+        epochs = self.epochs(ratio)
+        target = max(1, round(0.4 * epochs / self.kept_checkpoints))
+        return max(d for d in range(1, target + 1) if epochs % d == 0)
+
+    def as_dict(self) -> Dict:
+        return asdict(self)
+
+
+PROTOCOLS: Dict[str, Protocol] = {
+    # the benchmark of 2026-12-18..22 (BENCHMARKS.md): 40 train / 40 val frames, 20 % = 8 labelled, 400 steps
+    "v1": Protocol("v1", "80 simulated frames (40 train / 40 val), 400 steps", kitti_frames=80, finetune_iters=400),
+    # protocol v2: 200 train / 200 val frames (20 % = 40 labelled), 400 steps, read off the weight average
+    "v2": Protocol("v2", "400 simulated frames (200 train / 200 val), 400 steps", kitti_frames=400,
+                   finetune_iters=400),
+    # tiny sizes for the tests and `--smoke`: checks the pipeline in minutes
+    "smoke": Protocol("smoke", "8 simulated frames, 4 steps", kitti_frames=8, finetune_iters=4, pretrain_frames=8,
+                      pretrain_iters=4, kept_checkpoints=2),
+}
+DEFAULT_PROTOCOL = "v2"
+
+
+def get_protocol(name: str) -> Protocol:
+    if name not in PROTOCOLS:
+        raise SystemExit(f"campaign: error: unknown protocol '{name}'; expected one of {', '.join(PROTOCOLS)}")
+    return PROTOCOLS[name]

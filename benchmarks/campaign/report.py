@@ -1,0 +1,210 @@
+"""The campaign's tables and plot, rebuilt from the result files alone (`python -m benchmarks.campaign report`).
+
+* Noise: the spread of scratch at 20 % with one seed varied at a time (nuisance: subset 0 fixed; subset:
+  nuisance 0 fixed), both together (seeds k = (k, k)), and the val-frame bootstrap of single runs; for the
+  last-epoch weights and for their average (EMA), per class and for the mAP.
+* Controls and inits: mean ± std per init, the difference to scratch paired by seed with its 95 % interval, and
+  the share of the positive control's gain an init recovers (scratch 0 %, supervised 100 %).
+* Power: the paired std of two inits that must be equal (scratch against the re-seeded random init), and what
+  it lets N seeds resolve.
+Runs of different CPUs are never pooled silently: each table names the CPUs behind it.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+from benchmarks.campaign import stats
+from benchmarks.campaign.plan import INITS
+from benchmarks.campaign.protocols import PROTOCOLS
+from benchmarks.campaign.store import ResultStore
+
+WEIGHTS = ("final", "ema")
+WEIGHT_LABELS = {"final": "last-epoch weights", "ema": "weight average (EMA)"}
+CLASSES = ("Car", "Pedestrian", "Cyclist")
+LABELS = {"scratch": "Scratch", "supervised": "Positive control: backbone trained with labels",
+          "random_reseed": "Negative control: re-seeded random backbone",
+          "trail": "TraIL-Det", "proposalcontrast": "ProposalContrast"}
+
+
+def value(record: Dict, weights: str = "final", cls: Optional[str] = None) -> Optional[float]:
+    """The run's moderate 3D R40 mAP (or `cls`'s moderate 3D R40 AP) for `weights`."""
+    m = record["metrics"].get(weights)
+    if m is None:
+        return None
+    if cls is None:
+        return m["mAP_3d_R40"]
+    return m["ap"].get(cls, {}).get("3d_R40", [None, None, None])[1]
+
+
+def select(records: Sequence[Dict], init: str, ratio: float, subset: Optional[int] = None,
+           nuisance: Optional[int] = None, same_seeds: bool = False) -> List[Dict]:
+    out = [r for r in records if r["init"] == init and abs(r["ratio"] - ratio) < 1e-9]
+    if subset is not None:
+        out = [r for r in out if r["subset_seed"] == subset]
+    if nuisance is not None:
+        out = [r for r in out if r["nuisance_seed"] == nuisance]
+    if same_seeds:
+        out = [r for r in out if r["subset_seed"] == r["nuisance_seed"]]
+    return out
+
+
+def by_seed(records: Sequence[Dict], weights: str) -> Dict[int, float]:
+    """{k: value} for runs at seeds (k, k)."""
+    return {r["subset_seed"]: value(r, weights) for r in records
+            if r["subset_seed"] == r["nuisance_seed"] and value(r, weights) is not None}
+
+
+def _fmt(x: Optional[float], digits: int = 2) -> str:
+    return "n/a" if x is None else f"{x:.{digits}f}"
+
+
+def _spread_row(name: str, runs: Sequence[Dict], weights: str) -> str:
+    cells = [stats.std([v for v in (value(r, weights, c) for r in runs) if v is not None]) for c in CLASSES]
+    maps = [value(r, weights) for r in runs if value(r, weights) is not None]
+    return (f"| {name} | {len(maps)} | {_fmt(stats.mean(maps))} | **{_fmt(stats.std(maps))}** | "
+            + " | ".join(_fmt(c) for c in cells) + " |")
+
+
+def noise_table(records: Sequence[Dict]) -> List[str]:
+    md = ["| what varies (scratch, 20 %) | runs | mean mAP | std mAP | std Car | std Ped. | std Cyc. |",
+          "|---|---:|---:|---:|---:|---:|---:|"]
+    for weights in WEIGHTS:
+        tag = WEIGHT_LABELS[weights]
+        md.append(_spread_row(f"nuisance seed (subset 0), {tag}", select(records, "scratch", 0.2, subset=0), weights))
+        md.append(_spread_row(f"labelled subset (nuisance 0), {tag}", select(records, "scratch", 0.2, nuisance=0),
+                              weights))
+        md.append(_spread_row(f"both (seeds k, k), {tag}", select(records, "scratch", 0.2, same_seeds=True),
+                              weights))
+    boots = {w: [r["metrics"][w]["bootstrap"]["std"] for r in records
+                 if "bootstrap" in r["metrics"].get(w, {}) and r["init"] == "scratch"] for w in WEIGHTS}
+    for weights in WEIGHTS:
+        if boots[weights]:
+            md.append(f"| val frames (bootstrap of one run's predictions, mean over runs), {WEIGHT_LABELS[weights]} | "
+                      f"{len(boots[weights])} | | **{_fmt(stats.mean(boots[weights]))}** | | | |")
+    return md
+
+
+def equal_init_pairs(records: Sequence[Dict], weights: str) -> Optional[Dict]:
+    """Scratch against the re-seeded random init, paired by seed: two inits that must be equal."""
+    return stats.paired(by_seed(select(records, "random_reseed", 0.2), weights),
+                        by_seed(select(records, "scratch", 0.2), weights))
+
+
+def init_table(records: Sequence[Dict], ratio: float) -> List[str]:
+    inits = [i for i in INITS if select(records, i, ratio, same_seeds=True)]
+    if not inits:
+        return []
+    md = [f"| init ({ratio:.0%} labels) | " + " | ".join(
+        f"mAP, {WEIGHT_LABELS[w]}" for w in WEIGHTS) + " | − scratch (EMA), paired by seed | share of the positive "
+          "control's gain (EMA) |", "|---|---:|---:|---|---:|"]
+    scratch = by_seed(select(records, "scratch", ratio), "ema")
+    positive = stats.paired(by_seed(select(records, "supervised", ratio), "ema"), scratch)
+    for init in inits:
+        runs = select(records, init, ratio, same_seeds=True)
+        cells = []
+        for w in WEIGHTS:
+            vals = [value(r, w) for r in runs if value(r, w) is not None]
+            cells.append(f"{_fmt(stats.mean(vals))} ± {_fmt(stats.std(vals))} (n={len(vals)})" if len(vals) > 1
+                         else f"{_fmt(stats.mean(vals))} (n={len(vals)})")
+        diff = None if init == "scratch" else stats.paired(by_seed(runs, "ema"), scratch)
+        share = "0 %" if init == "scratch" else "n/a"
+        if diff is not None and positive is not None and positive["mean"] > 0:
+            share = f"{100 * diff['mean'] / positive['mean']:.0f} %"
+        md.append(f"| {LABELS.get(init, init)} | " + " | ".join(cells) + " | "
+                  + ("—" if init == "scratch" else stats.format_paired(diff)) + f" | {share} |")
+    return md
+
+
+def power_lines(records: Sequence[Dict], protocol: str) -> List[str]:
+    out = []
+    for weights in WEIGHTS:
+        p = equal_init_pairs(records, weights)
+        if p is None or p["std"] is None:
+            continue
+        cpus = sorted({r["cpu"] for r in records})
+        out.append(f"- {WEIGHT_LABELS[weights]}: paired std **{p['std']:.2f}** mAP between scratch and the re-seeded "
+                   f"random init (n={p['n']} seeds, {', '.join(cpus)}): protocol {protocol} resolves "
+                   f"±{stats.resolvable(p['std'], 5):.2f} mAP with 5 seeds and ±{stats.resolvable(p['std'], 10):.2f} "
+                   f"with 10 (2 standard errors); a +1 mAP effect needs {stats.seeds_needed(p['std'], 1.0)} seeds.")
+    return out
+
+
+def build(store: ResultStore, protocol: str) -> str:
+    records = store.records(protocol)
+    p = PROTOCOLS.get(protocol)
+    cpus = sorted({f"{r['cpu']} (torch {r['torch']}, {r['threads']} thread)" for r in records})
+    md = [f"### Protocol {protocol}: {p.summary if p else ''}", "",
+          f"{len(records)} result files in `{store.root / protocol}`; CPUs: {'; '.join(cpus) or 'none'}. "
+          "Moderate mAP = 3D AP R40 over Car / Pedestrian / Cyclist on the val half.", ""]
+    if not records:
+        return "\n".join(md) + "\n"
+    power = power_lines(records, protocol)
+    if power:
+        md += ["Power:", ""] + power + [""]
+    md += ["Where the noise comes from (standard deviations over runs):", ""] + noise_table(records) + [""]
+    for ratio in sorted({r["ratio"] for r in records}):
+        table = init_table(records, ratio)
+        if table:
+            md += table + [""]
+    return "\n".join(md) + "\n"
+
+
+def plot(store: ResultStore, protocol: str, out: Path) -> Optional[Path]:
+    """Each init's runs at 20 % (dots, both weights) and their means: `out` (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    records = store.records(protocol)
+    inits = [i for i in INITS if select(records, i, 0.2)]
+    if not inits:
+        return None
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.6 * len(inits)), 4), dpi=110)
+    try:
+        for x, init in enumerate(inits):
+            for dx, weights, color in ((-0.12, "final", "0.5"), (0.12, "ema", "tab:blue")):
+                vals = [value(r, weights) for r in select(records, init, 0.2) if value(r, weights) is not None]
+                ax.scatter([x + dx] * len(vals), vals, s=14, color=color,
+                           label=WEIGHT_LABELS[weights] if x == 0 else None)
+                if vals:
+                    ax.hlines(stats.mean(vals), x + dx - 0.1, x + dx + 0.1, color=color)
+        ax.set_xticks(range(len(inits)))
+        ax.set_xticklabels([LABELS.get(i, i).split(":")[0] for i in inits], fontsize=8)
+        ax.set_ylabel("moderate mAP, 3D R40 (%)")
+        ax.set_title(f"protocol {protocol}, 20 % labels: every run (bars: means)")
+        ax.grid(alpha=0.3, axis="y")
+        ax.legend(fontsize=8)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(out, bbox_inches="tight")
+    finally:
+        plt.close(fig)
+    return out
+
+
+
+def headline(store: ResultStore, protocol: str = "v2", ratio: float = 0.2) -> List[str]:
+    """A few lines for the quickstart: what the protocol has established so far, intervals included."""
+    records = store.records(protocol) if (store.root / protocol).is_dir() else []
+    if not records:
+        return [f"Protocol {protocol} of the benchmark has no finished runs in {store.root / protocol} yet."]
+    cpus = sorted({r["cpu"] for r in records})
+    lines = [f"The benchmark's protocol {protocol} ({PROTOCOLS[protocol].summary}, {ratio:.0%} labels, the weight "
+             f"average; {len(records)} runs on {', '.join(cpus)}):"]
+    scratch = by_seed(select(records, "scratch", ratio), "ema")
+    if scratch:
+        lines.append(f"  scratch {stats.mean(list(scratch.values())):.2f} moderate mAP over {len(scratch)} seeds")
+    for init in INITS[1:]:
+        diff = stats.paired(by_seed(select(records, init, ratio), "ema"), scratch)
+        if diff is not None:
+            lines.append(f"  {LABELS[init]} − scratch: {stats.format_paired(diff)}")
+    if stats.paired(by_seed(select(records, "trail", ratio), "ema"), scratch) is None:
+        lines.append(f"  TraIL-Det has not been measured on protocol {protocol} yet: no gain of it is established.")
+    equal = equal_init_pairs(records, "ema")
+    if equal is not None and equal["std"] is not None:
+        lines.append(f"One run is not the result: two inits that must be equal differ by {equal['std']:.2f} mAP "
+                     f"(paired std over {equal['n']} seeds) on this protocol.")
+    else:
+        lines.append("One run is not the result: runs of the same settings spread by several mAP (BENCHMARKS.md).")
+    return lines

@@ -1,0 +1,96 @@
+"""The numbers of the campaign's tables: spreads, paired differences with 95 % intervals, power, bootstrap."""
+from __future__ import annotations
+
+import math
+import pickle
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+
+CLASSES = ("Car", "Pedestrian", "Cyclist")
+
+
+def mean(values: Sequence[float]) -> Optional[float]:
+    return float(np.mean(values)) if len(values) else None
+
+
+def std(values: Sequence[float]) -> Optional[float]:
+    """Sample standard deviation (ddof 1); None under two values."""
+    return float(np.std(values, ddof=1)) if len(values) > 1 else None
+
+
+def t_quantile(n: int, level: float = 0.95) -> float:
+    """Two-sided Student-t quantile for n values (n - 1 degrees of freedom)."""
+    from scipy.stats import t
+
+    return float(t.ppf(0.5 + level / 2, n - 1))
+
+
+def paired(first: Dict[int, float], second: Dict[int, float]) -> Optional[Dict]:
+    """first - second over the keys both hold: n, mean, std, SE, the 95 % t interval, how often first is above."""
+    keys = sorted(set(first) & set(second))
+    if not keys:
+        return None
+    diffs = [first[k] - second[k] for k in keys]
+    out = {"n": len(diffs), "mean": float(np.mean(diffs)), "std": std(diffs), "above": sum(d > 0 for d in diffs),
+           "se": None, "ci95": None}
+    if len(diffs) > 1:
+        out["se"] = out["std"] / math.sqrt(len(diffs))
+        half = t_quantile(len(diffs)) * out["se"]
+        out["ci95"] = (out["mean"] - half, out["mean"] + half)
+    return out
+
+
+def resolvable(paired_std: float, n: int) -> float:
+    """The smallest true difference that n paired seeds put 2 standard errors from 0: 2 S / sqrt(n)."""
+    return 2.0 * paired_std / math.sqrt(n)
+
+
+def seeds_needed(paired_std: float, effect: float) -> int:
+    """Seeds for `effect` to sit 2 standard errors from 0 at paired std S."""
+    return max(2, math.ceil((2.0 * paired_std / effect) ** 2))
+
+
+def format_paired(p: Optional[Dict]) -> str:
+    if p is None:
+        return "n/a"
+    if p["n"] == 1:
+        return f"{p['mean']:+.2f} (n=1)"
+    lo, hi = p["ci95"]
+    return f"{p['mean']:+.2f} ± {p['se']:.2f} SE, 95 % [{lo:+.2f}, {hi:+.2f}] (n={p['n']}, above in {p['above']})"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the val-frame bootstrap: how much of a run's number is the choice of val frames
+# ---------------------------------------------------------------------------------------------------------------
+def bootstrap_maps(gt_annos: List[dict], dt_annos: List[dict], replicates: int, seed: int = 0,
+                   classes: Sequence[str] = CLASSES) -> List[float]:
+    """Moderate 3D R40 mAP of `replicates` resamplings (with replacement) of the val frames."""
+    from pcdet_trail.datasets.kitti.kitti_object_eval_python.eval import get_official_eval_result
+    from pcdet_trail.engine.eval_utils import moderate_map
+
+    rng = np.random.default_rng(seed)
+    maps = []
+    for _ in range(replicates):
+        idx = rng.integers(0, len(gt_annos), len(gt_annos))
+        text, _ = get_official_eval_result([gt_annos[i] for i in idx], [dt_annos[i] for i in idx], list(classes))
+        maps.append(moderate_map(text, "3d", "R40", list(classes)))
+    return maps
+
+
+def val_bootstrap(result_pkl: Path, data_root: Path, replicates: int) -> Dict:
+    """{'replicates', 'std', 'p2.5', 'p97.5'} of the val-frame bootstrap of one evaluation's predictions."""
+    with open(result_pkl, "rb") as f:
+        det_annos = pickle.load(f)
+    with open(Path(data_root) / "kitti_infos_val.pkl", "rb") as f:
+        infos = pickle.load(f)
+    by_frame = {str(d["frame_id"]): d for d in det_annos}
+    frames = [str(info["point_cloud"]["lidar_idx"]) for info in infos]
+    missing = [f for f in frames if f not in by_frame]
+    if missing:
+        raise SystemExit(f"campaign: error: {result_pkl} has no predictions for {len(missing)} val frames "
+                         f"(first: {missing[0]}); is it an evaluation of {data_root}?")
+    maps = bootstrap_maps([info["annos"] for info in infos], [by_frame[f] for f in frames], replicates)
+    return {"replicates": replicates, "std": std(maps), "p2.5": float(np.percentile(maps, 2.5)),
+            "p97.5": float(np.percentile(maps, 97.5))}

@@ -1,0 +1,149 @@
+"""The label-efficiency campaign (benchmarks/campaign): protocols, plans, the results store, the statistics, the
+report rebuilt from result files, and one real end-to-end campaign at smoke size (train.py, EMA, resume)."""
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from benchmarks.campaign import report, stats  # noqa: E402
+from benchmarks.campaign.__main__ import main as campaign_main  # noqa: E402
+from benchmarks.campaign.plan import RunSpec, build_plan  # noqa: E402
+from benchmarks.campaign.protocols import PROTOCOLS, get_protocol  # noqa: E402
+from benchmarks.campaign.store import REQUIRED, ResultStore, read_record  # noqa: E402
+
+
+def test_protocol_schedules_end_on_a_saved_checkpoint():
+    for protocol in PROTOCOLS.values():
+        for ratio in (0.05, 0.1, 0.2, 0.5, 1.0):
+            epochs, interval = protocol.epochs(ratio), protocol.checkpoint_interval(ratio)
+            assert epochs % interval == 0  # the last epoch is saved, so train.py evaluates it
+            steps = epochs * math.ceil(protocol.labelled_frames(ratio) / protocol.batch)
+            assert protocol.finetune_iters <= steps < protocol.finetune_iters + protocol.labelled_frames(ratio)
+    v2 = get_protocol("v2")
+    assert (v2.val_frames, v2.labelled_frames(0.2), v2.epochs(0.2)) == (200, 40, 20)
+    with pytest.raises(SystemExit, match="unknown protocol 'v9'"):
+        get_protocol("v9")
+
+
+def test_instrument_plan_interleaves_controls_and_noise_without_repeats():
+    plan = build_plan("instrument", "v2", [0, 1])
+    ids = [s.run_id for s in plan]
+    assert len(ids) == len(set(ids))
+    assert ids[:3] == ["second_scratch_r20_sub0_nui0", "second_supervised_r20_sub0_nui0",
+                       "second_random_reseed_r20_sub0_nui0"]
+    assert "second_scratch_r20_sub0_nui1" in ids and "second_scratch_r20_sub1_nui0" in ids
+    noise = build_plan("noise", "v2", [0, 1, 2])
+    assert {(s.subset_seed, s.nuisance_seed) for s in noise} == {(0, 0), (0, 1), (0, 2), (1, 0), (2, 0)}
+    with pytest.raises(SystemExit, match="unknown init"):
+        build_plan("main", "v2", [0], inits=["nope"])
+
+
+def _record(spec: RunSpec, final: float, ema: float, cpu: str = "cpu A", **ap) -> dict:
+    def metrics(v):
+        return {"mAP_3d_R40": v, "mAP_3d_R11": v, "ap": {c: {"3d_R40": [v, ap.get(c, v), v]} for c in
+                                                         ("Car", "Pedestrian", "Cyclist")}}
+    return {"schema": 1, "run_id": spec.run_id, "protocol": spec.protocol, "init": spec.init, "ratio": spec.ratio,
+            "subset_seed": spec.subset_seed, "nuisance_seed": spec.nuisance_seed,
+            "metrics": {"final": metrics(final), "ema": metrics(ema)}, "command": "python ...",
+            "cfg_sha256": "0" * 64, "cpu": cpu, "torch": "2.13.0", "threads": 1, "wall_s": 1.0}
+
+
+def test_store_round_trip_and_clear_errors(tmp_path):
+    store = ResultStore(tmp_path)
+    spec = RunSpec("v2", "scratch", 0.2, 0, 1)
+    assert not store.has(spec)
+    path = store.write(spec, _record(spec, 10.0, 11.0))
+    assert path == tmp_path / "v2" / "second_scratch_r20_sub0_nui1.json" and store.has(spec)
+    assert store.load(spec)["metrics"]["ema"]["mAP_3d_R40"] == 11.0
+    assert not list(path.parent.glob("*.tmp"))
+    with pytest.raises(ValueError, match="missing cfg_sha256"):
+        store.write(spec, {k: v for k, v in _record(spec, 1, 1).items() if k != "cfg_sha256"})
+    path.write_text("{not json")
+    with pytest.raises(SystemExit, match="second_scratch_r20_sub0_nui1.json is unreadable"):
+        read_record(path)
+
+
+def test_paired_interval_and_power():
+    p = stats.paired({0: 3.0, 1: 5.0, 2: 4.0}, {0: 1.0, 1: 2.0, 2: 2.0, 3: 9.0})
+    diffs = np.array([2.0, 3.0, 2.0])
+    assert p["n"] == 3 and p["above"] == 3 and p["mean"] == pytest.approx(diffs.mean())
+    se = diffs.std(ddof=1) / math.sqrt(3)
+    assert p["se"] == pytest.approx(se)
+    assert p["ci95"][1] - p["mean"] == pytest.approx(4.302653 * se, rel=1e-5)  # t(0.975, 2 dof)
+    assert stats.resolvable(1.0, 4) == pytest.approx(1.0)
+    assert stats.seeds_needed(4.5, 2.0) == 21
+    assert "95 %" in stats.format_paired(p) and stats.paired({0: 1.0}, {1: 2.0}) is None
+
+
+def test_report_from_result_files(tmp_path):
+    store = ResultStore(tmp_path)
+    values = {("scratch", 0, 0): 10.0, ("scratch", 0, 1): 12.0, ("scratch", 0, 2): 14.0,  # nuisance std 2
+              ("scratch", 1, 0): 10.0, ("scratch", 2, 0): 16.0,
+              ("scratch", 1, 1): 11.0, ("scratch", 2, 2): 13.0,
+              ("supervised", 0, 0): 20.0, ("supervised", 1, 1): 21.0, ("supervised", 2, 2): 23.0,
+              ("random_reseed", 0, 0): 10.5, ("random_reseed", 1, 1): 10.5, ("random_reseed", 2, 2): 13.5}
+    for (init, sub, nui), v in values.items():
+        spec = RunSpec("v2", init, 0.2, sub, nui)
+        store.write(spec, _record(spec, v - 1.0, v))
+    text = report.build(store, "v2")
+    nuisance_row = next(line for line in text.splitlines() if line.startswith("| nuisance seed (subset 0), weight"))
+    assert "| 3 | 12.00 | **2.00** |" in nuisance_row
+    subset_row = next(line for line in text.splitlines() if line.startswith("| labelled subset (nuisance 0), weight"))
+    assert "**3.46**" in subset_row  # std of 10, 10, 16
+    # negative control - scratch: +0.5, -0.5, +0.5 -> paired std 0.577
+    assert "paired std **0.58** mAP" in text
+    # supervised - scratch = +10 on average; the negative control recovers 1/6 / 10 of it
+    sup = next(line for line in text.splitlines() if line.startswith("| Positive control"))
+    assert "+10.00" in sup and "| 100 % |" in sup
+    neg = next(line for line in text.splitlines() if line.startswith("| Negative control"))
+    assert "| 2 % |" in neg
+    png = report.plot(store, "v2", tmp_path / "plot.png")
+    assert png.stat().st_size > 1000
+
+
+@pytest.mark.slow
+def test_smoke_campaign_end_to_end_and_resume(tmp_path, capsys):
+    """Three real runs (scratch and both controls) through train.py at smoke size, then a second invocation that
+    finds every result file and trains nothing."""
+    work, results = tmp_path / "work", tmp_path / "results"
+    args = ["run", "--protocol", "smoke", "--plan", "controls", "--seeds", "0", "--jobs", "2", "--work", str(work),
+            "--results", str(results), "--bootstrap", "2"]
+    assert campaign_main(args) == 0
+    files = sorted((results / "smoke").glob("*.json"))
+    assert [f.stem for f in files] == ["second_random_reseed_r20_sub0_nui0", "second_scratch_r20_sub0_nui0",
+                                       "second_supervised_r20_sub0_nui0"]
+    records = [json.loads(f.read_text()) for f in files]
+    for record in records:
+        assert set(REQUIRED) <= set(record)
+        assert set(record["metrics"]) == {"final", "ema"}  # the weight average is evaluated too
+        assert record["metrics"]["final"]["bootstrap"]["replicates"] == 2
+        assert "<work>" in record["command"] and str(work) not in record["command"]
+        assert "OPTIMIZATION.EMA_DECAY 0.99" in record["command"]
+    assert len({r["cfg_sha256"] for r in records}) == 1  # same cfg, the init is an argument
+    assert records[0]["init_checkpoint"]["sha256"] != records[2]["init_checkpoint"]["sha256"]
+    ema_ckpt = work / "runs" / "smoke" / "second_scratch_r20_sub0_nui0" / "ema" / "checkpoint_epoch_4.pth"
+    assert ema_ckpt.is_file()
+    capsys.readouterr()
+    mtimes = [f.stat().st_mtime for f in files]
+    assert campaign_main(args) == 0
+    assert "0 runs to go" in capsys.readouterr().out
+    assert [f.stat().st_mtime for f in files] == mtimes
+
+    # post hoc: the mean of the last 2 checkpoints' evaluations, added to the records (nothing else changes)
+    assert campaign_main(["posthoc", "--protocol", "smoke", "--work", str(work), "--results", str(results),
+                          "--last_k", "2"]) == 0
+    after = json.loads(files[1].read_text())
+    assert after["metrics"]["last2"]["epochs"] == [3, 4]
+    per_epoch = after["metrics"]["last2"]["per_epoch"]
+    assert per_epoch[-1] == after["metrics"]["final"]["mAP_3d_R40"]
+    assert after["metrics"]["last2"]["mAP_3d_R40"] == pytest.approx(sum(per_epoch) / 2)
+    assert {k: v for k, v in after.items() if k != "metrics"} == {k: v for k, v in records[1].items()
+                                                                 if k != "metrics"}
