@@ -52,7 +52,8 @@ def _record(spec: RunSpec, final: float, ema: float, cpu: str = "cpu A", **ap) -
                                                          ("Car", "Pedestrian", "Cyclist")}}
     return {"schema": 1, "run_id": spec.run_id, "protocol": spec.protocol, "init": spec.init, "ratio": spec.ratio,
             "subset_seed": spec.subset_seed, "nuisance_seed": spec.nuisance_seed,
-            "metrics": {"final": metrics(final), "ema": metrics(ema)}, "command": "python ...",
+            "metrics": {"final": metrics(final), "ema": metrics(ema), "final_pbn": metrics(ema)},
+            "command": "python ...",
             "cfg_sha256": "0" * 64, "cpu": cpu, "torch": "2.13.0", "threads": 1, "wall_s": 1.0}
 
 
@@ -94,6 +95,7 @@ def test_report_from_result_files(tmp_path):
         spec = RunSpec("v2", init, 0.2, sub, nui)
         store.write(spec, _record(spec, v - 1.0, v))
     text = report.build(store, "v2")
+    assert "the protocol's read-out: last-epoch weights, precise BN" in text
     nuisance_row = next(line for line in text.splitlines() if line.startswith("| nuisance seed (subset 0), weight"))
     assert "| 3 | 12.00 | **2.00** |" in nuisance_row
     subset_row = next(line for line in text.splitlines() if line.startswith("| labelled subset (nuisance 0), weight"))
@@ -123,7 +125,8 @@ def test_smoke_campaign_end_to_end_and_resume(tmp_path, capsys):
     records = [json.loads(f.read_text()) for f in files]
     for record in records:
         assert set(REQUIRED) <= set(record)
-        assert set(record["metrics"]) == {"final", "ema"}  # the weight average is evaluated too
+        # the weight average is evaluated too, and both with precise BatchNorm statistics
+        assert set(record["metrics"]) == {"final", "ema", "final_pbn", "ema_pbn"}
         assert record["metrics"]["final"]["bootstrap"]["replicates"] == 2
         assert "<work>" in record["command"] and str(work) not in record["command"]
         assert "OPTIMIZATION.EMA_DECAY 0.99" in record["command"]

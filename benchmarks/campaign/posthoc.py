@@ -1,8 +1,9 @@
-"""Evaluations added to finished runs whose folders are on this machine: the mean of the last K checkpoints'
-evaluations (`last<K>`) and the val-frame bootstrap of the final and EMA evaluations. Each rewrites the run's
+"""Evaluations added to finished runs whose folders are on this machine: the final and EMA weights with precise
+BatchNorm statistics (`final_pbn`, `ema_pbn`), the mean of the last K checkpoints' evaluations (`last<K>`) and the
+val-frame bootstrap of each evaluation. Each rewrites the run's
 result file (the record gains keys; nothing it held changes).
 
-    python -m benchmarks.campaign posthoc --protocol v2 --last_k 3 --bootstrap 100 [--commit]
+    python -m benchmarks.campaign posthoc --protocol v2 --precise_bn --last_k 3 --bootstrap 50 [--commit]
 """
 from __future__ import annotations
 
@@ -48,10 +49,22 @@ def add_last_k(runner: Runner, spec: RunSpec, record: Dict, k: int) -> bool:
     return True
 
 
+def add_precise_bn(runner: Runner, spec: RunSpec, record: Dict) -> bool:
+    """metrics['final_pbn'] / ['ema_pbn']: those weights with their BatchNorm statistics recomputed."""
+    changed = False
+    for weights in ("final", "ema"):
+        if weights in record["metrics"] and f"{weights}_pbn" not in record["metrics"]:
+            metrics = runner.precise_bn(spec, weights)
+            if metrics is not None:
+                record["metrics"][f"{weights}_pbn"] = metrics
+                changed = True
+    return changed
+
+
 def add_bootstrap(runner: Runner, spec: RunSpec, record: Dict, replicates: int) -> bool:
     changed = False
     data = runner.data_for(runner.protocol.sim_seed, runner.protocol.kitti_frames)
-    for weights in ("final", "ema"):
+    for weights in ("final", "ema", "final_pbn", "ema_pbn"):
         pkl = runner.eval_dir(spec, weights) / "result.pkl"
         metrics: Optional[Dict] = record["metrics"].get(weights)
         if metrics is None or "bootstrap" in metrics or not pkl.is_file():
@@ -61,14 +74,16 @@ def add_bootstrap(runner: Runner, spec: RunSpec, record: Dict, replicates: int) 
     return changed
 
 
-def posthoc(runner: Runner, specs: List[RunSpec], last_k: int, bootstrap: int, on_change=None) -> int:
+def posthoc(runner: Runner, specs: List[RunSpec], last_k: int, bootstrap: int, on_change=None,
+            precise_bn: bool = False) -> int:
     """Add what is asked to every finished run of `specs` found here; returns how many records changed."""
     changed = 0
     for spec in specs:
         record = runner.store.load(spec)
         if record is None or not Path(runner.run_dir(spec)).is_dir():
             continue
-        did = add_last_k(runner, spec, record, last_k) if last_k > 1 else False
+        did = add_precise_bn(runner, spec, record) if precise_bn else False
+        did = (add_last_k(runner, spec, record, last_k) if last_k > 1 else False) or did
         did = (add_bootstrap(runner, spec, record, bootstrap) if bootstrap else False) or did
         if did:
             runner.store.write(spec, record)

@@ -19,6 +19,8 @@ class Protocol:
     sim_seed: int = 0
     batch: int = 2
     ema_decay: float = 0.99  # OPTIMIZATION.EMA_DECAY of every fine-tuning (evaluated beside the final weights)
+    precise_bn_passes: int = 2  # BatchNorm statistics recomputed for the final and EMA weights (tools/precise_bn.py)
+    readout: str = "final_pbn"  # the evaluation the tables lead with: final / ema / final_pbn / ema_pbn / last<K>
     kept_checkpoints: int = 5  # the last epoch checkpoints kept (the mean-of-last-K evaluation reads them)
     pretrain_frames: int = 200  # simulated frames of `pretrain_seed` behind every pre-trained init (train half used)
     pretrain_seed: int = 7
@@ -60,7 +62,7 @@ PROTOCOLS: Dict[str, Protocol] = {
                    finetune_iters=400),
     # tiny sizes for the tests and `--smoke`: checks the pipeline in minutes
     "smoke": Protocol("smoke", "8 simulated frames, 4 steps", kitti_frames=8, finetune_iters=4, pretrain_frames=8,
-                      pretrain_iters=4, kept_checkpoints=2),
+                      pretrain_iters=4, kept_checkpoints=2, precise_bn_passes=1),
 }
 DEFAULT_PROTOCOL = "v2"
 

@@ -19,8 +19,19 @@ from benchmarks.campaign.plan import INITS
 from benchmarks.campaign.protocols import PROTOCOLS
 from benchmarks.campaign.store import ResultStore
 
-WEIGHTS = ("final", "ema")
-WEIGHT_LABELS = {"final": "last-epoch weights", "ema": "weight average (EMA)"}
+WEIGHTS = ("final", "ema", "final_pbn", "ema_pbn", "last3")  # the evaluations a record may hold, in table order
+WEIGHT_LABELS = {"final": "last-epoch weights", "ema": "weight average (EMA)",
+                 "final_pbn": "last-epoch weights, precise BN", "ema_pbn": "EMA, precise BN",
+                 "last3": "mean of the last 3 checkpoints' evaluations"}
+
+
+def readout_of(protocol: str) -> str:
+    return PROTOCOLS[protocol].readout if protocol in PROTOCOLS else "final"
+
+
+def present(records: Sequence[Dict]) -> List[str]:
+    """The evaluations some record holds, in table order."""
+    return [w for w in WEIGHTS if any(w in r["metrics"] for r in records)]
 CLASSES = ("Car", "Pedestrian", "Cyclist")
 LABELS = {"scratch": "Scratch", "supervised": "Positive control: backbone trained with labels",
           "random_reseed": "Negative control: re-seeded random backbone",
@@ -69,7 +80,7 @@ def _spread_row(name: str, runs: Sequence[Dict], weights: str) -> str:
 def noise_table(records: Sequence[Dict]) -> List[str]:
     md = ["| what varies (scratch, 20 %) | runs | mean mAP | std mAP | std Car | std Ped. | std Cyc. |",
           "|---|---:|---:|---:|---:|---:|---:|"]
-    for weights in WEIGHTS:
+    for weights in present(records):
         tag = WEIGHT_LABELS[weights]
         md.append(_spread_row(f"nuisance seed (subset 0), {tag}", select(records, "scratch", 0.2, subset=0), weights))
         md.append(_spread_row(f"labelled subset (nuisance 0), {tag}", select(records, "scratch", 0.2, nuisance=0),
@@ -77,8 +88,8 @@ def noise_table(records: Sequence[Dict]) -> List[str]:
         md.append(_spread_row(f"both (seeds k, k), {tag}", select(records, "scratch", 0.2, same_seeds=True),
                               weights))
     boots = {w: [r["metrics"][w]["bootstrap"]["std"] for r in records
-                 if "bootstrap" in r["metrics"].get(w, {}) and r["init"] == "scratch"] for w in WEIGHTS}
-    for weights in WEIGHTS:
+                 if "bootstrap" in r["metrics"].get(w, {}) and r["init"] == "scratch"] for w in present(records)}
+    for weights in present(records):
         if boots[weights]:
             md.append(f"| val frames (bootstrap of one run's predictions, mean over runs), {WEIGHT_LABELS[weights]} | "
                       f"{len(boots[weights])} | | **{_fmt(stats.mean(boots[weights]))}** | | | |")
@@ -91,23 +102,24 @@ def equal_init_pairs(records: Sequence[Dict], weights: str) -> Optional[Dict]:
                         by_seed(select(records, "scratch", 0.2), weights))
 
 
-def init_table(records: Sequence[Dict], ratio: float) -> List[str]:
+def init_table(records: Sequence[Dict], ratio: float, readout: str) -> List[str]:
     inits = [i for i in INITS if select(records, i, ratio, same_seeds=True)]
     if not inits:
         return []
-    md = [f"| init ({ratio:.0%} labels) | " + " | ".join(
-        f"mAP, {WEIGHT_LABELS[w]}" for w in WEIGHTS) + " | − scratch (EMA), paired by seed | share of the positive "
-          "control's gain (EMA) |", "|---|---:|---:|---|---:|"]
-    scratch = by_seed(select(records, "scratch", ratio), "ema")
-    positive = stats.paired(by_seed(select(records, "supervised", ratio), "ema"), scratch)
+    shown = present(records)
+    md = [f"| init ({ratio:.0%} labels) | " + " | ".join(f"mAP, {WEIGHT_LABELS[w]}" for w in shown)
+          + f" | − scratch ({WEIGHT_LABELS[readout]}), paired by seed | share of the positive control's gain |",
+          "|---|" + "---:|" * len(shown) + "---|---:|"]
+    scratch = by_seed(select(records, "scratch", ratio), readout)
+    positive = stats.paired(by_seed(select(records, "supervised", ratio), readout), scratch)
     for init in inits:
         runs = select(records, init, ratio, same_seeds=True)
         cells = []
-        for w in WEIGHTS:
+        for w in shown:
             vals = [value(r, w) for r in runs if value(r, w) is not None]
             cells.append(f"{_fmt(stats.mean(vals))} ± {_fmt(stats.std(vals))} (n={len(vals)})" if len(vals) > 1
                          else f"{_fmt(stats.mean(vals))} (n={len(vals)})")
-        diff = None if init == "scratch" else stats.paired(by_seed(runs, "ema"), scratch)
+        diff = None if init == "scratch" else stats.paired(by_seed(runs, readout), scratch)
         share = "0 %" if init == "scratch" else "n/a"
         if diff is not None and positive is not None and positive["mean"] > 0:
             share = f"{100 * diff['mean'] / positive['mean']:.0f} %"
@@ -118,7 +130,7 @@ def init_table(records: Sequence[Dict], ratio: float) -> List[str]:
 
 def power_lines(records: Sequence[Dict], protocol: str) -> List[str]:
     out = []
-    for weights in WEIGHTS:
+    for weights in present(records):
         p = equal_init_pairs(records, weights)
         if p is None or p["std"] is None:
             continue
@@ -136,7 +148,8 @@ def build(store: ResultStore, protocol: str) -> str:
     cpus = sorted({f"{r['cpu']} (torch {r['torch']}, {r['threads']} thread)" for r in records})
     md = [f"### Protocol {protocol}: {p.summary if p else ''}", "",
           f"{len(records)} result files in `{store.root / protocol}`; CPUs: {'; '.join(cpus) or 'none'}. "
-          "Moderate mAP = 3D AP R40 over Car / Pedestrian / Cyclist on the val half.", ""]
+          "Moderate mAP = 3D AP R40 over Car / Pedestrian / Cyclist on the val half; the protocol's read-out: "
+          f"{WEIGHT_LABELS[readout_of(protocol)]}.", ""]
     if not records:
         return "\n".join(md) + "\n"
     power = power_lines(records, protocol)
@@ -144,7 +157,7 @@ def build(store: ResultStore, protocol: str) -> str:
         md += ["Power:", ""] + power + [""]
     md += ["Where the noise comes from (standard deviations over runs):", ""] + noise_table(records) + [""]
     for ratio in sorted({r["ratio"] for r in records}):
-        table = init_table(records, ratio)
+        table = init_table(records, ratio, readout_of(protocol))
         if table:
             md += table + [""]
     return "\n".join(md) + "\n"
@@ -164,7 +177,7 @@ def plot(store: ResultStore, protocol: str, out: Path) -> Optional[Path]:
     fig, ax = plt.subplots(figsize=(max(5.0, 1.6 * len(inits)), 4), dpi=110)
     try:
         for x, init in enumerate(inits):
-            for dx, weights, color in ((-0.12, "final", "0.5"), (0.12, "ema", "tab:blue")):
+            for dx, weights, color in ((-0.12, "final", "0.5"), (0.12, readout_of(protocol), "tab:blue")):
                 vals = [value(r, weights) for r in select(records, init, 0.2) if value(r, weights) is not None]
                 ax.scatter([x + dx] * len(vals), vals, s=14, color=color,
                            label=WEIGHT_LABELS[weights] if x == 0 else None)
@@ -190,18 +203,19 @@ def headline(store: ResultStore, protocol: str = "v2", ratio: float = 0.2) -> Li
     if not records:
         return [f"Protocol {protocol} of the benchmark has no finished runs in {store.root / protocol} yet."]
     cpus = sorted({r["cpu"] for r in records})
-    lines = [f"The benchmark's protocol {protocol} ({PROTOCOLS[protocol].summary}, {ratio:.0%} labels, the weight "
-             f"average; {len(records)} runs on {', '.join(cpus)}):"]
-    scratch = by_seed(select(records, "scratch", ratio), "ema")
+    readout = readout_of(protocol)
+    lines = [f"The benchmark's protocol {protocol} ({PROTOCOLS[protocol].summary}, {ratio:.0%} labels, "
+             f"{WEIGHT_LABELS[readout]}; {len(records)} runs on {', '.join(cpus)}):"]
+    scratch = by_seed(select(records, "scratch", ratio), readout)
     if scratch:
         lines.append(f"  scratch {stats.mean(list(scratch.values())):.2f} moderate mAP over {len(scratch)} seeds")
     for init in INITS[1:]:
-        diff = stats.paired(by_seed(select(records, init, ratio), "ema"), scratch)
+        diff = stats.paired(by_seed(select(records, init, ratio), readout), scratch)
         if diff is not None:
             lines.append(f"  {LABELS[init]} − scratch: {stats.format_paired(diff)}")
-    if stats.paired(by_seed(select(records, "trail", ratio), "ema"), scratch) is None:
+    if stats.paired(by_seed(select(records, "trail", ratio), readout), scratch) is None:
         lines.append(f"  TraIL-Det has not been measured on protocol {protocol} yet: no gain of it is established.")
-    equal = equal_init_pairs(records, "ema")
+    equal = equal_init_pairs(records, readout)
     if equal is not None and equal["std"] is not None:
         lines.append(f"One run is not the result: two inits that must be equal differ by {equal['std']:.2f} mAP "
                      f"(paired std over {equal['n']} seeds) on this protocol.")

@@ -125,9 +125,35 @@ class Runner:
         return args + ["--set", *self.finetune_sets(spec, data)]
 
     def eval_dir(self, spec: RunSpec, weights: str) -> Path:
+        """Where the evaluation of `weights` ('final', 'ema', 'final_pbn', 'ema_pbn') of `spec` lands."""
+        epoch = self.protocol.epochs(spec.ratio)
+        if weights.endswith("_pbn"):  # scripts/test.py --ckpt ... --eval_tag <weights>
+            return self.run_dir(spec) / "eval" / f"epoch_{epoch}" / "val" / weights
         suffix = "_ema" if weights == "ema" else ""
-        return (self.run_dir(spec) / "eval" / f"eval_with_train{suffix}" / f"epoch_{self.protocol.epochs(spec.ratio)}"
-                / "val")
+        return self.run_dir(spec) / "eval" / f"eval_with_train{suffix}" / f"epoch_{epoch}" / "val"
+
+    def precise_bn(self, spec: RunSpec, weights: str) -> Optional[Dict]:
+        """Metrics of `weights` ('final' or 'ema') with BatchNorm statistics recomputed for them
+        (`pcdet_trail.tools.precise_bn`, protocol.precise_bn_passes passes over the run's labelled frames), or
+        None when the run's checkpoint is not here."""
+        epoch = self.protocol.epochs(spec.ratio)
+        source = self.run_dir(spec) / ("ckpt" if weights == "final" else "ema") / f"checkpoint_epoch_{epoch}.pth"
+        tag = f"{weights}_pbn"
+        result = self.eval_dir(spec, tag) / "result.txt"
+        if not result.is_file():
+            if not source.is_file():
+                return None
+            data = self.data_for(self.protocol.sim_seed, self.protocol.kitti_frames)
+            sets = self.finetune_sets(spec, data)
+            out = self.run_dir(spec) / "precise_bn" / weights / f"checkpoint_epoch_{epoch}.pth"
+            log = self.run_dir(spec) / "precise_bn.log"
+            run_logged([sys.executable, "-m", "pcdet_trail.tools.precise_bn", "--cfg_file", self.protocol.detector_cfg,
+                        "--ckpt", source, "--out", out, "--passes", self.protocol.precise_bn_passes,
+                        "--batch_size", self.protocol.batch, "--set", *sets], log, self.threads)
+            run_logged([sys.executable, "scripts/test.py", "--cfg_file", self.protocol.detector_cfg, "--ckpt", out,
+                        "--output_dir", self.run_dir(spec), "--eval_tag", tag, "--batch_size", self.protocol.batch,
+                        "--workers", 0, "--set", *sets], log, self.threads)
+        return moderate_maps(result.read_text())
 
     def run(self, spec: RunSpec) -> Optional[Dict]:
         """Train and evaluate `spec` unless its result file exists; returns its record, or None when another
@@ -157,6 +183,10 @@ class Runner:
             result = self.eval_dir(spec, weights) / "result.txt"
             if result.is_file():
                 metrics[weights] = moderate_maps(result.read_text())
+                if self.protocol.precise_bn_passes:
+                    pbn = self.precise_bn(spec, weights)
+                    if pbn is not None:
+                        metrics[f"{weights}_pbn"] = pbn
                 if self.bootstrap:
                     metrics[weights]["bootstrap"] = stats.val_bootstrap(
                         self.eval_dir(spec, weights) / "result.pkl",

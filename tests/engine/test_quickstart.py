@@ -235,7 +235,7 @@ def test_the_protocol_v2_figures_come_from_the_result_files(tmp_path):
         run_id = f"second_{init}_r20_sub{seed}_nui{seed}"
         metrics = {"mAP_3d_R40": value, "mAP_3d_R11": value, "ap": {}}
         record = {"schema": 1, "run_id": run_id, "protocol": "v2", "init": init, "ratio": 0.2, "subset_seed": seed,
-                  "nuisance_seed": seed, "metrics": {"final": metrics, "ema": metrics}, "command": "python ...",
+                  "nuisance_seed": seed, "metrics": {"final": metrics, "ema": metrics, "final_pbn": metrics}, "command": "python ...",
                   "cfg_sha256": "0" * 64, "cpu": "cpu A", "torch": "2.13.0", "threads": 1, "wall_s": 1.0}
         (tmp_path / "v2").mkdir(exist_ok=True)
         (tmp_path / "v2" / f"{run_id}.json").write_text(json.dumps(record))
