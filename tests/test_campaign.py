@@ -107,6 +107,12 @@ def test_report_from_result_files(tmp_path):
     assert "+10.00" in sup and "| 100 % |" in sup
     neg = next(line for line in text.splitlines() if line.startswith("| Negative control"))
     assert "| 2 % |" in neg
+    assert "against the schedule" not in text  # one schedule length only so far
+    for seed, v in ((0, 8.0), (1, 9.0)):
+        spec = RunSpec("v2_s200", "scratch", 0.2, seed, seed)
+        store.write(spec, _record(spec, v, v))
+    schedule = report.build(store, "v2").split("against the schedule")[1]
+    assert "| 200 | 8.50 | 0.71 | 2 (seeds 0, 1) |" in schedule and "| 400 | 11.33 |" in schedule
     png = report.plot(store, "v2", tmp_path / "plot.png")
     assert png.stat().st_size > 1000
 

@@ -14,6 +14,7 @@ import argparse
 import subprocess
 import sys
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import List, Optional, Sequence
@@ -43,6 +44,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
                    help="posthoc: evaluate the final and EMA weights with recomputed BatchNorm statistics")
     p.add_argument("--commit", action="store_true", help="git-commit each result file as it lands")
     p.add_argument("--max_runs", type=int, default=None, help="stop after this many new runs")
+    p.add_argument("--md", default=None, help="report: also write the tables to this markdown file")
+    p.add_argument("--png", default=None, help="report: also save the per-run plot (PNG) here")
     args = p.parse_args(argv)
     for r in args.ratios:
         if not 0.0 < r <= 1.0:
@@ -62,10 +65,18 @@ def commit_result(path: Path, spec: RunSpec, record: dict, lock: threading.Lock,
     message = (f"campaign {spec.protocol}: {spec.run_id} {what}mAP {m['final']['mAP_3d_R40']:.2f}"
                + (f" (EMA {ema:.2f})" if ema is not None else "") + f", {record['cpu']}")
     with lock:
-        subprocess.run(["git", "add", "-f", str(path)], cwd=str(REPO), check=True)
-        staged = subprocess.run(["git", "diff", "--cached", "--quiet", "--", str(path)], cwd=str(REPO))
-        if staged.returncode != 0:  # something to commit (not committed by another process already)
-            subprocess.run(["git", "commit", "-q", "-m", message, "--", str(path)], cwd=str(REPO), check=True)
+        for attempt in range(5):  # another process (a second campaign, a post-hoc pass) may hold git's index lock
+            try:
+                subprocess.run(["git", "add", "-f", str(path)], cwd=str(REPO), check=True)
+                staged = subprocess.run(["git", "diff", "--cached", "--quiet", "--", str(path)], cwd=str(REPO))
+                if staged.returncode != 0:  # something to commit (not committed by another process already)
+                    subprocess.run(["git", "commit", "-q", "-m", message, "--", str(path)], cwd=str(REPO),
+                                   check=True)
+                return
+            except subprocess.CalledProcessError:
+                if attempt == 4:
+                    raise
+                time.sleep(2.0 * (attempt + 1))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -120,7 +131,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         for spec in plan_of(args):
             print(f"{'done' if store.has(spec) else 'todo'}  {spec.run_id}")
         return 0
-    print(report.build(store, args.protocol))
+    text = report.build(store, args.protocol)
+    print(text)
+    if args.md:
+        Path(args.md).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.md).write_text(text)
+    if args.png:
+        saved = report.plot(store, args.protocol, Path(args.png))
+        print(f"[campaign] plot: {saved}" if saved else "[campaign] plot: no runs at 20 % yet")
     return 0
 
 

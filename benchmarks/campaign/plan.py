@@ -11,6 +11,7 @@ Plans (`PLANS`):
   re-seeded random init) at 20 %, seeds k = (subset k, nuisance k);
 * `instrument`: both of the above, seed by seed (seed k: the controls at (k, k), then scratch at (0, k) and
   (k, 0)), so a campaign stopped at any point holds comparable pieces of each;
+* `schedule`: scratch at 20 %, seeds k = (k, k) (run it under protocol v2_s200 / v2 / v2_s800: the curve);
 * `main`: every init of `--inits` at every ratio of `--ratios`, seeds k = (subset k, nuisance k).
 """
 from __future__ import annotations
@@ -62,9 +63,11 @@ def build_plan(name: str, protocol: str, seeds: Sequence[int], inits: Sequence[s
                 if spec not in runs:
                     runs.append(spec)
         return runs
+    if name == "schedule":
+        return paired_plan(protocol, ("scratch",), (0.2,), seeds)
     if name == "main":
         return paired_plan(protocol, inits, ratios, seeds)
     raise SystemExit(f"campaign: error: unknown plan '{name}'; expected one of {', '.join(PLANS)}")
 
 
-PLANS = ("noise", "controls", "instrument", "main")
+PLANS = ("noise", "controls", "instrument", "schedule", "main")

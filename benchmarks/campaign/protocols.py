@@ -60,11 +60,15 @@ PROTOCOLS: Dict[str, Protocol] = {
     # protocol v2: 200 train / 200 val frames (20 % = 40 labelled), 400 steps, read off the weight average
     "v2": Protocol("v2", "400 simulated frames (200 train / 200 val), 400 steps", kitti_frames=400,
                    finetune_iters=400),
+    # protocol v2's schedule probe: the same runs with half and twice the steps (has scratch stopped rising?)
+    "v2_s200": Protocol("v2_s200", "protocol v2 with 200 steps", kitti_frames=400, finetune_iters=200),
+    "v2_s800": Protocol("v2_s800", "protocol v2 with 800 steps", kitti_frames=400, finetune_iters=800),
     # tiny sizes for the tests and `--smoke`: checks the pipeline in minutes
     "smoke": Protocol("smoke", "8 simulated frames, 4 steps", kitti_frames=8, finetune_iters=4, pretrain_frames=8,
                       pretrain_iters=4, kept_checkpoints=2, precise_bn_passes=1),
 }
 DEFAULT_PROTOCOL = "v2"
+SCHEDULE_FAMILY = {"v2": ("v2_s200", "v2", "v2_s800")}  # protocols that differ from the key's in steps only
 
 
 def get_protocol(name: str) -> Protocol:

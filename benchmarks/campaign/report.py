@@ -16,8 +16,8 @@ from typing import Dict, List, Optional, Sequence
 
 from benchmarks.campaign import stats
 from benchmarks.campaign.plan import INITS
-from benchmarks.campaign.protocols import PROTOCOLS
-from benchmarks.campaign.store import ResultStore
+from benchmarks.campaign.protocols import PROTOCOLS, SCHEDULE_FAMILY
+from benchmarks.campaign.store import REPO, ResultStore
 
 WEIGHTS = ("final", "ema", "final_pbn", "ema_pbn", "last3")  # the evaluations a record may hold, in table order
 WEIGHT_LABELS = {"final": "last-epoch weights", "ema": "weight average (EMA)",
@@ -142,12 +142,32 @@ def power_lines(records: Sequence[Dict], protocol: str) -> List[str]:
     return out
 
 
+def schedule_table(store: ResultStore, protocol: str) -> List[str]:
+    """Scratch at 20 % (seeds k, k) under the protocols that differ from `protocol` in steps only: has it stopped
+    rising?"""
+    family = SCHEDULE_FAMILY.get(protocol, ())
+    rows = []
+    for name in family:
+        records = store.records(name) if (store.root / name).is_dir() else []
+        runs = by_seed(select(records, "scratch", 0.2), readout_of(name))
+        if runs:
+            vals = list(runs.values())
+            rows.append(f"| {PROTOCOLS[name].finetune_iters} | {_fmt(stats.mean(vals))} | {_fmt(stats.std(vals))} | "
+                        f"{len(vals)} (seeds {', '.join(map(str, sorted(runs)))}) |")
+    if len(rows) < 2:
+        return []
+    return [f"Scratch at 20 % against the schedule ({WEIGHT_LABELS[readout_of(protocol)]}):", "",
+            "| steps | mean mAP | std | runs |", "|---:|---:|---:|---|"] + rows + [""]
+
+
 def build(store: ResultStore, protocol: str) -> str:
     records = store.records(protocol)
     p = PROTOCOLS.get(protocol)
     cpus = sorted({f"{r['cpu']} (torch {r['torch']}, {r['threads']} thread)" for r in records})
+    where = store.root / protocol
+    where = where.relative_to(REPO) if where.is_relative_to(REPO) else where
     md = [f"### Protocol {protocol}: {p.summary if p else ''}", "",
-          f"{len(records)} result files in `{store.root / protocol}`; CPUs: {'; '.join(cpus) or 'none'}. "
+          f"{len(records)} result files in `{where}`; CPUs: {'; '.join(cpus) or 'none'}. "
           "Moderate mAP = 3D AP R40 over Car / Pedestrian / Cyclist on the val half; the protocol's read-out: "
           f"{WEIGHT_LABELS[readout_of(protocol)]}.", ""]
     if not records:
@@ -160,6 +180,7 @@ def build(store: ResultStore, protocol: str) -> str:
         table = init_table(records, ratio, readout_of(protocol))
         if table:
             md += table + [""]
+    md += schedule_table(store, protocol)
     return "\n".join(md) + "\n"
 
 
