@@ -113,6 +113,12 @@ def test_report_from_result_files(tmp_path):
         store.write(spec, _record(spec, v, v))
     schedule = report.build(store, "v2").split("against the schedule")[1]
     assert "| 200 | 8.50 | 0.71 | 2 (seeds 0, 1) |" in schedule and "| 400 | 11.33 |" in schedule
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# x\n| h |\n|---|\n{report.README_BEGIN}\n| stale |\n{report.README_END}\nafter\n")
+    assert report.update_readme(readme, store, "v2")
+    body = readme.read_text()
+    assert "| stale |" not in body and body.endswith("after\n") and body.startswith("# x\n")
+    assert "| Positive control: backbone trained with labels | 21.33 ± 1.53 | +10.00 ± " in body
     png = report.plot(store, "v2", tmp_path / "plot.png")
     assert png.stat().st_size > 1000
 

@@ -46,6 +46,7 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     p.add_argument("--max_runs", type=int, default=None, help="stop after this many new runs")
     p.add_argument("--md", default=None, help="report: also write the tables to this markdown file")
     p.add_argument("--png", default=None, help="report: also save the per-run plot (PNG) here")
+    p.add_argument("--readme", default=None, help="report: rewrite the rows between this file's campaign markers")
     args = p.parse_args(argv)
     for r in args.ratios:
         if not 0.0 < r <= 1.0:
@@ -136,6 +137,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if args.md:
         Path(args.md).parent.mkdir(parents=True, exist_ok=True)
         Path(args.md).write_text(text)
+    if args.readme:
+        if not report.update_readme(Path(args.readme), store, args.protocol):
+            raise SystemExit(f"campaign: error: {args.readme} has no {report.README_BEGIN} ... {report.README_END} "
+                             f"markers")
     if args.png:
         saved = report.plot(store, args.protocol, Path(args.png))
         print(f"[campaign] plot: {saved}" if saved else "[campaign] plot: no runs at 20 % yet")

@@ -243,3 +243,35 @@ def headline(store: ResultStore, protocol: str = "v2", ratio: float = 0.2) -> Li
     else:
         lines.append("One run is not the result: runs of the same settings spread by several mAP (BENCHMARKS.md).")
     return lines
+
+
+README_BEGIN, README_END = "<!-- campaign-v2-rows -->", "<!-- /campaign-v2-rows -->"
+
+
+def readme_rows(store: ResultStore, protocol: str = "v2", ratio: float = 0.2) -> List[str]:
+    """The README's results rows: each init's mean (the protocol's read-out) and its paired difference to scratch."""
+    records = store.records(protocol) if (store.root / protocol).is_dir() else []
+    readout = readout_of(protocol)
+    scratch = by_seed(select(records, "scratch", ratio), readout)
+    rows = []
+    for init in INITS:
+        runs = by_seed(select(records, init, ratio), readout)
+        if not runs:
+            continue
+        vals = list(runs.values())
+        level = f"{stats.mean(vals):.2f}" + (f" ± {stats.std(vals):.2f}" if len(vals) > 1 else "")
+        diff = "—" if init == "scratch" else stats.format_paired(stats.paired(runs, scratch))
+        rows.append(f"| {LABELS[init]} | {level} | {diff} | {len(vals)} |")
+    return rows
+
+
+def update_readme(readme: Path, store: ResultStore, protocol: str = "v2") -> bool:
+    """Replace the rows between the README's campaign markers; False when the markers are absent."""
+    text = readme.read_text()
+    if README_BEGIN not in text or README_END not in text:
+        return False
+    head, rest = text.split(README_BEGIN, 1)
+    _, tail = rest.split(README_END, 1)
+    body = "\n".join([README_BEGIN, *readme_rows(store, protocol), README_END])
+    readme.write_text(head + body + tail)
+    return True
