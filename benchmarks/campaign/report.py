@@ -222,7 +222,8 @@ def headline(store: ResultStore, protocol: str = "v2", ratio: float = 0.2) -> Li
     """A few lines for the quickstart: what the protocol has established so far, intervals included."""
     records = store.records(protocol) if (store.root / protocol).is_dir() else []
     if not records:
-        return [f"Protocol {protocol} of the benchmark has no finished runs in {store.root / protocol} yet."]
+        return [f"Protocol {protocol} of the benchmark has no finished runs in {store.root / protocol} yet.",
+                "One run is not the result: runs of the same settings spread by several mAP (BENCHMARKS.md)."]
     cpus = sorted({r["cpu"] for r in records})
     readout = readout_of(protocol)
     lines = [f"The benchmark's protocol {protocol} ({PROTOCOLS[protocol].summary}, {ratio:.0%} labels, "

@@ -126,7 +126,8 @@ def test_quickstart_tiny_end_to_end(tmp_path):
     for noise in QUIET_IN_CONSOLE:
         assert noise in scratch_log, noise
     _check_table(proc, out)
-    assert "The benchmark" not in proc.stdout  # 4 frames, 1 epoch: not the card's settings, no comparison
+    assert "ran these settings on seeds" not in proc.stdout  # 4 frames, 1 epoch: not the card's settings
+    assert "protocol v2" in proc.stdout and "One run is not the result" in proc.stdout  # the campaign's figures
     pngs = {p.name for p in (out / "vis").glob("*.png")}
     assert {"ap_bars.png", "loss_finetune.png"} <= pngs and "loss_pretrain.png" not in pngs
     assert any(n.startswith("bev_compare_") for n in pngs)
