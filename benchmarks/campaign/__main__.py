@@ -47,6 +47,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     p.add_argument("--md", default=None, help="report: also write the tables to this markdown file")
     p.add_argument("--png", default=None, help="report: also save the per-run plot (PNG) here")
     p.add_argument("--readme", default=None, help="report: rewrite the rows between this file's campaign markers")
+    p.add_argument("--benchmarks_md", default=None,
+                   help="report: rewrite the generated tables between this file's campaign-report markers")
     args = p.parse_args(argv)
     for r in args.ratios:
         if not 0.0 < r <= 1.0:
@@ -141,6 +143,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if not report.update_readme(Path(args.readme), store, args.protocol):
             raise SystemExit(f"campaign: error: {args.readme} has no {report.README_BEGIN} ... {report.README_END} "
                              f"markers")
+    if args.benchmarks_md:
+        if not report.update_benchmarks_md(Path(args.benchmarks_md), store, args.protocol):
+            raise SystemExit(f"campaign: error: {args.benchmarks_md} has no {report.REPORT_BEGIN} ... "
+                             f"{report.REPORT_END} markers")
     if args.png:
         saved = report.plot(store, args.protocol, Path(args.png))
         print(f"[campaign] plot: {saved}" if saved else "[campaign] plot: no runs at 20 % yet")

@@ -266,13 +266,26 @@ def readme_rows(store: ResultStore, protocol: str = "v2", ratio: float = 0.2) ->
     return rows
 
 
+REPORT_BEGIN, REPORT_END = "<!-- campaign-v2-report -->", "<!-- /campaign-v2-report -->"
+
+
+def replace_between(path: Path, begin: str, end: str, lines: Sequence[str]) -> bool:
+    """Replace what lies between the markers `begin` and `end` of `path`; False when they are absent."""
+    text = path.read_text()
+    if begin not in text or end not in text:
+        return False
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    path.write_text(head + "\n".join([begin, *lines, end]) + tail)
+    return True
+
+
 def update_readme(readme: Path, store: ResultStore, protocol: str = "v2") -> bool:
     """Replace the rows between the README's campaign markers; False when the markers are absent."""
-    text = readme.read_text()
-    if README_BEGIN not in text or README_END not in text:
-        return False
-    head, rest = text.split(README_BEGIN, 1)
-    _, tail = rest.split(README_END, 1)
-    body = "\n".join([README_BEGIN, *readme_rows(store, protocol), README_END])
-    readme.write_text(head + body + tail)
-    return True
+    return replace_between(readme, README_BEGIN, README_END, readme_rows(store, protocol))
+
+
+def update_benchmarks_md(path: Path, store: ResultStore, protocol: str = "v2") -> bool:
+    """Replace the generated tables between BENCHMARKS.md's report markers (headings one level down)."""
+    text = build(store, protocol).replace("### Protocol", "#### Protocol", 1)
+    return replace_between(path, REPORT_BEGIN, REPORT_END, text.rstrip("\n").splitlines())
