@@ -112,10 +112,16 @@ def snapshot() -> Tuple[dict, object]:
     return dict(sys.modules), torch.Tensor.cuda
 
 
+INSTALLED_TOP_LEVEL = ('pcdet', 'SharedArray', 'torch_scatter')  # what the install functions put in sys.modules
+
+
 def uninstall_openpcdet(saved: Tuple[dict, object]) -> None:
+    """Drop the `pcdet.*` (and stub) modules added since `saved = snapshot()`, restore the saved ones and
+    `torch.Tensor.cuda`. Third-party modules imported meanwhile stay: numpy's, spconv's and numba's extension
+    modules cannot be imported a second time in one process."""
     modules, cuda = saved
     for name in list(sys.modules):
-        if name not in modules:
+        if name not in modules and name.split('.')[0] in INSTALLED_TOP_LEVEL:
             del sys.modules[name]
     sys.modules.update(modules)
     torch.Tensor.cuda = cuda

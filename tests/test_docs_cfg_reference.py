@@ -33,7 +33,10 @@ KEY_LIST = REPO / "tests" / "data" / "reference" / "openpcdet_cfg_keys.txt"
 REFERENCE_FILES = ["dataset_configs/kitti_dataset.yaml", "dataset_configs/waymo_dataset.yaml",
                    "dataset_configs/custom_dataset.yaml", "kitti_models/second.yaml", "kitti_models/pointrcnn.yaml",
                    "kitti_models/pv_rcnn.yaml", "waymo_models/second.yaml", "waymo_models/pv_rcnn.yaml",
-                   "waymo_models/centerpoint.yaml", "waymo_models/centerpoint_without_resnet.yaml"]
+                   "waymo_models/centerpoint.yaml", "waymo_models/centerpoint_without_resnet.yaml",
+                   "kitti_models/PartA2.yaml", "kitti_models/PartA2_free.yaml", "waymo_models/PartA2.yaml",
+                   "kitti_models/voxel_rcnn_car.yaml", "waymo_models/pv_rcnn_with_centerhead_rpn.yaml",
+                   "waymo_models/voxel_rcnn_with_centerhead_dyn_voxel.yaml"]
 
 FILE_REF = re.compile(r"`((?:pcdet_trail|scripts|benchmarks|tests)/[\w./-]+\.(?:py|sh))(?:::([\w.]+))?`")
 CFG_FILE_REF = re.compile(r"`(cfgs/[\w./-]+\.yaml)`")
@@ -74,17 +77,16 @@ def project_keys() -> Dict[str, Set[str]]:
     return out
 
 
-def reference_sources() -> Optional[Dict[str, Path]]:
-    """{rel: OpenPCDet's file} when every reference file is on this machine, else None."""
+def reference_sources() -> Dict[str, Path]:
+    """{rel: OpenPCDet's file} for the reference files found on this machine (all, some or none of them)."""
     shared = REPO.parent / "shared" / "reference" / "openpcdet_cfgs"
     roots = [Path(os.environ["OPENPCDET_ROOT"]) / "tools" / "cfgs"] if os.environ.get("OPENPCDET_ROOT") else []
     roots += [shared, REPO.parent / "openpcdet" / "tools" / "cfgs"]
     found = {}
     for rel in REFERENCE_FILES:
         hits = [root / rel for root in roots if (root / rel).is_file()]
-        if not hits:
-            return None
-        found[rel] = hits[0]
+        if hits:
+            found[rel] = hits[0]
     return found
 
 
@@ -154,11 +156,16 @@ def code_references(text: str) -> List[tuple]:
 
 # ----------------------------------------------------------------------------------------------- tests
 def test_stored_openpcdet_keys_match_openpcdet_files():
+    """Equal to the keys of OpenPCDet's files when all are here; when only some are (e.g. the shared reference
+    copies without the Part-A2 cfgs), the stored list holds every key of those."""
     sources = reference_sources()
-    if sources is None:
+    if not sources:
         pytest.skip("OpenPCDet's cfg files are not on this machine; the stored key list is used as it is")
-    assert stored_reference_keys() == reference_keys_from(sources), \
-        "tests/data/reference/openpcdet_cfg_keys.txt is stale: run python tests/test_docs_cfg_reference.py --write"
+    stale = "tests/data/reference/openpcdet_cfg_keys.txt is stale: run python tests/test_docs_cfg_reference.py --write"
+    if len(sources) == len(REFERENCE_FILES):
+        assert stored_reference_keys() == reference_keys_from(sources), stale
+    else:
+        assert reference_keys_from(sources) <= stored_reference_keys(), stale
 
 
 def test_key_tree_names_list_entries_and_dataset_bodies(tmp_path):
@@ -239,8 +246,9 @@ def test_readme_links_the_docs():
 if __name__ == "__main__":
     if "--write" in sys.argv[1:]:
         found = reference_sources()
-        if found is None:
-            sys.exit("OpenPCDet's cfg files not found (set OPENPCDET_ROOT to an OpenPCDet checkout)")
+        if len(found) != len(REFERENCE_FILES):
+            sys.exit("OpenPCDet's cfg files not all found (set OPENPCDET_ROOT to an OpenPCDet checkout): missing "
+                     + ", ".join(rel for rel in REFERENCE_FILES if rel not in found))
         write_reference_keys(reference_keys_from(found))
         print(f"wrote {KEY_LIST}")
     for name, files in sorted(extra_keys().items()):

@@ -76,6 +76,21 @@ def get_voxel_centers(voxel_coords: torch.Tensor, downsample_times: Union[int, f
     return (voxel_centers + 0.5) * voxel_size_t + pc_range
 
 
+def scatter_point_inds(indices: torch.Tensor, point_inds: torch.Tensor, shape) -> torch.Tensor:
+    """Dense tensor of `shape` holding point_inds (N,) at indices (N, len(shape)), -1 elsewhere."""
+    ret = torch.full(tuple(int(s) for s in shape), -1, dtype=point_inds.dtype, device=point_inds.device)
+    flat = indices.reshape(-1, indices.shape[-1]).long()
+    ret[tuple(flat[:, i] for i in range(flat.shape[1]))] = point_inds
+    return ret
+
+
+def generate_voxel2pinds(sparse_tensor) -> torch.Tensor:
+    """(B, *spatial_shape) int32 table: the row of each active site of a SparseConvTensor, -1 elsewhere."""
+    indices = sparse_tensor.indices.long()  # (N, 4) [b, z, y, x]
+    rows = torch.arange(indices.shape[0], device=indices.device, dtype=torch.int32)
+    return scatter_point_inds(indices, rows, [sparse_tensor.batch_size] + list(sparse_tensor.spatial_shape))
+
+
 class _CurrentStderrHandler(logging.StreamHandler):
     """Writes to whatever `sys.stderr` is at emit time, so a swapped or closed stream is never used."""
 

@@ -94,6 +94,14 @@ def compute_ops() -> Dict[str, np.ndarray]:
     out["fps_stack"] = stack_utils.stack_farthest_point_sample(xyz, torch.tensor([1500, 2500]).int(), 128).numpy()
     out["ball_batch"] = batch_utils.ball_query(0.8, 8, xyz.view(2, 2000, 3).contiguous(),
                                                centres.view(2, 50, 3).contiguous()).numpy()
+    from pcdet_trail.ops.pointnet2 import voxel_query
+    table = torch.full((1, 8, 100, 100), -1, dtype=torch.int32)  # the voxels above as a (B, Z, Y, X) row table
+    table[0, coords[:, 0].long(), coords[:, 1].long(), coords[:, 2].long()] = torch.arange(len(coords)).int()
+    voxel_xyz = (coords[:, [2, 1, 0]].float() + 0.5) * torch.tensor([0.4, 0.4, 0.5]) + torch.tensor([0.0, -20, -3])
+    query_coords = torch.cat([torch.zeros(len(centres), 1, dtype=torch.int32),
+                              ((centres[:, [2, 1, 0]] - torch.tensor([-3.0, -20, 0])) /
+                               torch.tensor([0.5, 0.4, 0.4])).floor().int()], dim=1)
+    out["voxel_query"] = voxel_query.voxel_query((2, 3, 3), 1.0, 16, voxel_xyz, centres, query_coords, table).numpy()
 
     boxes = np.zeros((300, 7), dtype=np.float32)
     boxes[:, 0:2] = rng.uniform(-2, 2, (300, 2)) + np.array([35.0, 10.0])

@@ -7,6 +7,7 @@ from .center_head import CenterHead
 from .point_head_box import PointHeadBox
 from .point_head_simple import PointHeadSimple
 from .point_head_template import PointHeadTemplate
+from .point_intra_part_head import PointIntraPartOffsetHead
 
 __all__ = {
     'AnchorHeadTemplate': AnchorHeadTemplate,
@@ -15,6 +16,7 @@ __all__ = {
     'PointHeadTemplate': PointHeadTemplate,
     'PointHeadSimple': PointHeadSimple,
     'PointHeadBox': PointHeadBox,
+    'PointIntraPartOffsetHead': PointIntraPartOffsetHead,
 }
 
 register = make_register(__all__, "MODEL.DENSE_HEAD")

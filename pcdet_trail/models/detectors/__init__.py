@@ -1,10 +1,12 @@
 """Detector registry (OpenPCDet's `__all__` dict of `MODEL.NAME` -> class) and `build_detector`."""
 from pcdet_trail.models.detectors.centerpoint import CenterPoint
 from pcdet_trail.models.detectors.detector3d_template import Detector3DTemplate
+from pcdet_trail.models.detectors.PartA2_net import PartA2Net
 from pcdet_trail.models.detectors.pointrcnn import PointRCNN
 from pcdet_trail.models.detectors.pv_rcnn import PVRCNN
 from pcdet_trail.models.detectors.second_net import SECONDNet
 from pcdet_trail.models.detectors.trail_pretrain import TrailPretrain
+from pcdet_trail.models.detectors.voxel_rcnn import VoxelRCNN
 from pcdet_trail.utils.errors import ConfigError
 from pcdet_trail.utils.registry import lookup, make_register
 
@@ -14,7 +16,9 @@ __all__ = {
     "CenterPoint": CenterPoint,
     "PointRCNN": PointRCNN,
     "PVRCNN": PVRCNN,
+    "PartA2Net": PartA2Net,
     "TrailPretrain": TrailPretrain,
+    "VoxelRCNN": VoxelRCNN,
 }
 
 register = make_register(__all__, "MODEL")
