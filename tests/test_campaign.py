@@ -119,6 +119,12 @@ def test_report_from_result_files(tmp_path):
     body = readme.read_text()
     assert "| stale |" not in body and body.endswith("after\n") and body.startswith("# x\n")
     assert "| Positive control: backbone trained with labels | 21.33 ± 1.53 | +10.00 ± " in body
+    bench = tmp_path / "BENCHMARKS.md"
+    bench.write_text(f"# B\nprose\n{report.REPORT_BEGIN}\nold table\n{report.REPORT_END}\nmore prose\n")
+    assert report.update_benchmarks_md(bench, store, "v2")
+    body = bench.read_text()
+    assert "old table" not in body and "#### Protocol v2" in body and body.endswith("more prose\n")
+    assert not report.update_benchmarks_md(readme, store, "v2")  # no report markers in it
     png = report.plot(store, "v2", tmp_path / "plot.png")
     assert png.stat().st_size > 1000
 
