@@ -11,13 +11,17 @@ The frame is a simulated KITTI-format sweep (the built-in LiDAR simulator, HDL-6
   views (pairing only): `make_paired_views` alone (the rest is the usual voxelization, done twice);
 * backbone forward: VFE -> VoxelBackBone8x -> HeightCompression -> BaseBEVBackbone on both views;
 * sampling: neighbour pool + ball query (K, r) and bilinear BEV sampling at the centres and neighbours;
-* descriptor: TraIL (PDD(k), lexsort, resize); MAE: input projection + TraIL MAE; losses: D&S head + IPD + ICS;
+* descriptor: the TraIL's points (`DESCRIPTOR.POINTS`: cloud = a kNN over the view, capped at NSAMPLE) and the
+  TraIL itself (PDD(k), lexsort, resize, the rows of `DESCRIPTOR.ROWS`); MAE: input projection + TraIL MAE;
+  losses: D&S head + IPD + ICS;
 * backward: `loss.backward()` of the whole iteration;
 * backbone forward + backward (reference): the backbone alone with a fixed random projection of
   `spatial_features_2d` as the loss.
 
 TraIL overhead = (forward stages after the backbone) + (backward - backbone backward), against the reference;
-goal <= 25 %. Prints a markdown table.
+goal <= 25 %. The descriptor's share of the whole step (views + forward + backward) is printed too; goal <= 25 %
+(issue 34). Compare descriptor settings with `--set MODEL.TRAIL.DESCRIPTOR.POINTS slots` etc. Prints a markdown
+table.
 """
 from __future__ import annotations
 
@@ -72,11 +76,15 @@ def _iteration(model, batch: dict, device: torch.device) -> Dict[str, float]:
     batch = load_data_to_device({k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in batch.items()}, device)
     batch, times["backbone forward"] = _timed(lambda: model.run_backbone(batch), device)
     group, t_group = _timed(lambda: model.group(batch), device)
-    trail, times["descriptor (TraIL)"] = _timed(
-        lambda: model.trail_rows(group) if model.trail_cfg.use_trail else None, device)
-    (x_c, x_n), t_feat = _timed(lambda: model.proposal_features(batch, group, trail), device)
-    times["sampling (ball query + BEV)"] = t_group + t_feat
-    (z, s), times["MAE"] = _timed(lambda: model.embed(x_c, x_n, group["valid"], group["centers"].shape[0]), device)
+    t_ball = 0.0
+    if model.trail_cfg.use_trail:  # group() made them once; timed again alone (same inputs, same result)
+        _, t_ball = _timed(lambda: model.trail_ball(batch, group), device)
+    trail, t_rows = _timed(lambda: model.trail_rows(group) if model.trail_cfg.use_trail else None, device)
+    times["descriptor (TraIL points + rows)"] = t_ball + t_rows
+    backbone, t_feat = _timed(lambda: model.backbone_proposal_features(batch, group), device)
+    times["sampling (ball query + BEV)"] = max(t_group - t_ball, 0.0) + t_feat
+    inputs = model.pretext_inputs(group, trail, backbone)
+    (z, s), times["MAE"] = _timed(lambda: model.embed_inputs(batch, group, inputs), device)
     (loss, _), times["losses (D&S head + IPD + ICS)"] = _timed(lambda: model.compute_loss(z, s), device)
     _, times["backward"] = _timed(lambda: loss.backward(), device)
     model.zero_grad(set_to_none=True)
@@ -150,8 +158,13 @@ def main() -> None:
         print(f"| {key} | {value:.1f} |")
     print(f"| backbone forward + backward (reference) | {reference:.1f} |")
     print(f"| TraIL added in the model (forward after backbone + extra backward) | {added_fwd + added_bwd:.1f} |")
+    step = statistics.median(views_ms) + sum(med.values())
+    print(f"| whole step (views + forward + backward) | {step:.1f} |")
     print(f"\nTraIL overhead: {100.0 * (added_fwd + added_bwd) / reference:.1f} % of the backbone's forward + backward "
           f"(goal <= 25 %)")
+    print(f"descriptor: {100.0 * med['descriptor (TraIL points + rows)'] / step:.1f} % of the whole step "
+          f"(POINTS {model.trail_cfg.desc_points}, NSAMPLE {model.trail_cfg.desc_nsample}, ROWS "
+          f"{model.trail_cfg.rows}; goal <= 25 %)")
 
 
 if __name__ == "__main__":

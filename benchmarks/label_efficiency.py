@@ -93,9 +93,12 @@ VARIANTS: Dict[str, Optional[List[str]]] = {
     "trail_k10": ["MODEL.TRAIL.DESCRIPTOR.K", "10"],
     "trail_single_head": ["MODEL.TRAIL.MAE.NUM_HEADS", "1"],
     "trail_r_trail": ["MODEL.TRAIL.DESCRIPTOR.RING_RESTRICTED", "True"],
-    # the TraIL over (nearly) the whole ball: up to 256 of its points from a pool holding every point of the view,
-    # instead of the 16 neighbour slots (a random 16-subset of the ball, different in each view)
-    "trail_ball256": ["MODEL.TRAIL.NEIGHBOUR_POOL", "16384", "MODEL.TRAIL.DESCRIPTOR.NSAMPLE", "256"],
+    # the TraIL over up to 256 ball points of a pool holding (nearly) every point of the view (the default since
+    # 2026-12-24, DESCRIPTOR.POINTS cloud, takes the 256 nearest of the view itself); `trail_slots` is the TraIL
+    # of the rows before: over the 16 neighbour slots, a random 16-subset of the ball, different in each view
+    "trail_ball256": ["MODEL.TRAIL.NEIGHBOUR_POOL", "16384", "MODEL.TRAIL.DESCRIPTOR.POINTS", "pool",
+                      "MODEL.TRAIL.DESCRIPTOR.NSAMPLE", "256"],
+    "trail_slots": ["MODEL.TRAIL.DESCRIPTOR.POINTS", "slots"],
 }
 # Rough seconds per training step (batch 2) on 2 idle cores, for the time estimate printed before a run:
 # SECOND-tiny ~1 s (0.7 steps/s per job with --jobs 2); PointRCNN-tiny ~0.55 s (0.67-0.77 s per step per job at
@@ -127,12 +130,13 @@ KITTI_SENSOR_HEIGHT = 1.73  # KITTI's Velodyne above the road (m); Waymo's vehic
 UNLABELED_KITTI_SEED = 7  # --pretrain_data kitti: another simulator seed than the fine-tuning set (0)
 MAIN_VARIANTS = ("scratch", "proposalcontrast", "trail")
 ABLATION_VARIANTS = ("trail_k5", "trail", "trail_k10", "trail_single_head", "trail_r_trail")
-EXTRA_VARIANTS = ("trail_ball256",)  # not in the paper's Table 3: run with --variants, reported beside the ablations
+EXTRA_VARIANTS = ("trail_ball256", "trail_slots")  # not in the paper's Table 3: run with --variants, reported beside the ablations
 PAIRS = (("trail", "scratch"), ("proposalcontrast", "scratch"), ("trail", "proposalcontrast"))  # paired differences
 LABELS = {"scratch": "Scratch", "proposalcontrast": "ProposalContrast (its encoder, TraIL off)",
           "trail": "TraIL-Det (k=7)",
           "trail_k5": "TraIL-Det k=5", "trail_k10": "TraIL-Det k=10", "trail_single_head": "TraIL-Det, 1 head",
-          "trail_r_trail": "TraIL-Det, R-TraIL", "trail_ball256": "TraIL-Det, TraIL over 256 ball points"}
+          "trail_r_trail": "TraIL-Det, R-TraIL", "trail_ball256": "TraIL-Det, TraIL over 256 ball points",
+          "trail_slots": "TraIL-Det, TraIL over the 16 slots"}
 
 
 @dataclass

@@ -43,14 +43,6 @@ if __package__ in (None, ""):
 ABLATIONS = ("full", "backbone off", "geometry off", "both off")
 
 
-def _permute_view2(tensor: torch.Tensor, perms: torch.Tensor) -> torch.Tensor:
-    """tensor (B, N, ...) with b = 2 * scene + view; the rows of every view-2 frame reordered by perms (B, N)."""
-    out = tensor.clone()
-    for b in range(1, tensor.shape[0], 2):
-        out[b] = tensor[b][perms[b]]
-    return out
-
-
 def raw_match_accuracy(features: torch.Tensor) -> float:
     """features (B, N, D), b = 2 * scene + view -> % of view-1 rows whose nearest view-2 row (Euclidean, same
     scene) is their partner: how instance-telling an input is before any training (chance 100 / N)."""
@@ -63,30 +55,28 @@ def raw_match_accuracy(features: torch.Tensor) -> float:
 
 @torch.no_grad()
 def ipd_accuracy(model, batch: dict, ablation: str, seed: int) -> Dict[str, float]:
-    """IPD accuracy, IPD and ICS losses of one batch with `ablation`'s input group of view 2 permuted."""
+    """IPD accuracy, IPD and ICS losses of one batch with `ablation`'s input group of view 2 permuted (the
+    groups of `TrailPretrain.pretext_inputs`; the training log's shortcut measure permutes the same ones)."""
+    from pcdet_trail.trail.health import permute_view2, view2_permutations
+
     batch = model.run_backbone(copy.deepcopy(batch))
     group = model.group(batch)
     trail = model.trail_rows(group) if model.trail_cfg.use_trail else None
-    x_c, x_n = model.backbone_proposal_features(batch, group)  # (B, N, C), (B, N, K, C)
-    rel_pos = group["centers"][:, :, None] - group["neighbours"]  # (B, N, K, 3)
-    valid = group["valid"]  # (B, N, K)
-    generator = torch.Generator().manual_seed(seed)
-    perms = torch.stack([torch.randperm(x_c.shape[1], generator=generator) for _ in range(x_c.shape[0])])
+    inputs = model.pretext_inputs(group, trail, model.backbone_proposal_features(batch, group))
+    perms = view2_permutations(inputs["x_c"].shape[0], inputs["x_c"].shape[1], seed, inputs["x_c"].device)
+    permuted = dict(inputs)
     if ablation in ("backbone off", "both off"):
-        x_c, x_n = _permute_view2(x_c, perms), _permute_view2(x_n, perms)
+        permuted.update({k: permute_view2(inputs[k], perms) for k in ("x_c", "x_n")})
     if ablation in ("geometry off", "both off"):
-        if trail is not None:
-            trail = (_permute_view2(trail[0], perms), _permute_view2(trail[1], perms))
-        rel_pos, valid = _permute_view2(rel_pos, perms), _permute_view2(valid, perms)
-        group = dict(group, valid=valid)
-    p_c, p_n = model.proposal_features(batch, group, trail, (x_c, x_n))
-    z, s = model.embed(p_c, p_n, valid, x_c.shape[0], rel_pos.reshape(p_n.shape[0], p_n.shape[1], 3))
+        permuted.update({k: permute_view2(v, perms) for k, v in inputs.items()
+                         if k in ("valid", "rel_pos", "rows", "centre_row")})
+    z, s = model.embed_inputs(batch, group, permuted)
     _, tb_dict = model.compute_loss(z, s)
     out = {key: float(tb_dict[key]) for key in ("ipd_acc", "loss_ipd", "loss_ics")}
     if ablation == "full":  # the inputs themselves, matched by nearest neighbour
-        out["match_backbone"] = raw_match_accuracy(x_c)
+        out["match_backbone"] = raw_match_accuracy(inputs["x_c"])
         if trail is not None:
-            out["match_trail"] = raw_match_accuracy(trail[0].flatten(2))  # (B, N, K * W_t) rank-aligned rows
+            out["match_trail"] = raw_match_accuracy(trail[0].flatten(2))  # (B, N, T * W_t) rows of the tokens
     return out
 
 

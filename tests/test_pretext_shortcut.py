@@ -66,6 +66,15 @@ class IdentityInOneGroup:
         x_c, x_n = torch.cat([x_c, trail[1]], dim=-1), torch.cat([x_n, trail[0]], dim=-1)
         return x_c.reshape(-1, 2 * C), x_n.reshape(-1, K, 2 * C)
 
+    def pretext_inputs(self, group, trail, backbone):  # TrailPretrain's input groups
+        return {"x_c": backbone[0], "x_n": backbone[1], "valid": group["valid"],
+                "rel_pos": group["centers"][:, :, None] - group["neighbours"], "rows": trail[0], "centre_row": trail[1]}
+
+    def embed_inputs(self, batch, group, inputs):
+        x_c, x_n = self.proposal_features(batch, group, (inputs["rows"], inputs["centre_row"]),
+                                          (inputs["x_c"], inputs["x_n"]))
+        return self.embed(x_c, x_n, inputs["valid"], 2 * SCENES, inputs["rel_pos"].reshape(-1, K, 3))
+
     def embed(self, x_c, x_n, valid, batch, rel_pos):
         z = {"backbone": x_c[:, :C], "trail": x_c[:, C:], "rel_pos": rel_pos.reshape(rel_pos.shape[0], -1)}
         z = torch.nn.functional.normalize(z[self.carrier], dim=1).reshape(batch // 2, 2, NUM, -1)
@@ -88,16 +97,6 @@ def test_each_ablation_removes_only_its_group(carrier, removed_by):
             assert acc < 40.0, (carrier, ablation, acc)  # view 2 permuted: only the rows the permutation fixes match
         else:
             assert acc == pytest.approx(100.0), (carrier, ablation, acc)
-
-
-def test_permute_view2_reorders_view_two_rows_only():
-    tensor = torch.arange(4 * 5).reshape(4, 5).float()
-    perms = torch.stack([torch.randperm(5, generator=torch.Generator().manual_seed(i)) for i in range(4)])
-    out = shortcut._permute_view2(tensor, perms)
-    assert torch.equal(out[0], tensor[0]) and torch.equal(out[2], tensor[2])  # view 1 untouched
-    for b in (1, 3):
-        assert torch.equal(out[b], tensor[b][perms[b]])
-        assert sorted(out[b].tolist()) == sorted(tensor[b].tolist())  # a permutation, nothing lost
 
 
 def test_cli_rejects_mismatched_names():

@@ -15,17 +15,35 @@ Logged every step by `TrailPretrain` (console line, TensorBoard / `scalars.jsonl
 
 `CollapseMonitor` turns the first two into a warning line when they fall below documented floors
 (`EMB_STD_FLOOR`, `RANK_FLOOR`) for `patience` steps in a row.
+
+The shortcut measure (every `MODEL.TRAIL.HEALTH.INTERVAL` training steps, `ShortcutMonitor`): the IPD accuracy
+again, without gradients, once with view 2's geometry (its TraIL rows, neighbour offsets and masks) permuted over
+the proposals and once with its backbone features permuted, logged as `ipd_acc_geometry_permuted` and
+`ipd_acc_features_permuted` beside `ipd_acc_chance` (100 / (2N - 1), one positive among 2N - 1 rows). An input
+whose permutation leaves the accuracy where it was is an input the pretext does not use. It warns when
+
+* the pretext is solved by one input alone: `ipd_acc` >= SOLVED_ACC and one permuted accuracy within
+  USED_MARGIN points of it (e.g. the backbone alone solves it and the TraIL is ignored, BENCHMARKS.md
+  diagnostic 6);
+* it is still at chance after `WARMUP` steps: `ipd_acc` < CHANCE_FACTOR x chance.
+
+`pretext_health(records, total_steps)` is the after-the-run check of the shipped cfgs (docs/trail_method.md,
+"Health"): the descriptor measurably used, the pretext not solved in the first 10 % of the steps.
 """
 from __future__ import annotations
 
 import logging
 import math
-from typing import Dict, Optional
+from typing import Callable, Dict, Iterable, List, Optional
 
 import torch
 
 EMB_STD_FLOOR = 0.1  # health_emb_std below this: the embedding has (nearly) collapsed to a point
 RANK_FLOOR = 2.0  # health_rank below this: the centre features live on a line
+SOLVED_ACC = 90.0  # ipd_acc (%) from which the pretext counts as solved
+USED_MARGIN = 5.0  # points an input's permutation must cost for the input to count as used
+CHANCE_FACTOR = 5.0  # ipd_acc below this many times chance after the warm-up: still at chance
+EARLY_FRACTION = 0.1  # the pretext must not be solved within this share of the steps
 
 
 def embedding_std(z: torch.Tensor) -> float:
@@ -99,3 +117,100 @@ class CollapseMonitor:
         self.logger.warning(message)
         self.warnings += 1
         return message
+
+
+# ----------------------------------------------------------------------------------------------- shortcut
+def permute_view2(tensor: torch.Tensor, perms: torch.Tensor) -> torch.Tensor:
+    """tensor (B, N, ...) with b = 2 * scene + view: the rows of every view-2 frame reordered by perms (B, N)."""
+    out = tensor.clone()
+    out[1::2] = torch.stack([tensor[b][perms[b]] for b in range(1, tensor.shape[0], 2)])
+    return out
+
+
+def view2_permutations(batch: int, num: int, seed: int, device: torch.device) -> torch.Tensor:
+    """(B, N) long: a seeded random permutation of the proposals per frame (only view 2's are used)."""
+    generator = torch.Generator().manual_seed(int(seed))
+    return torch.stack([torch.randperm(num, generator=generator) for _ in range(batch)]).to(device)
+
+
+def shortcut_accuracies(ipd_accuracy: Callable[[Dict[str, torch.Tensor]], float], geometry: Dict[str, torch.Tensor],
+                        features: Dict[str, torch.Tensor], perms: torch.Tensor) -> Dict[str, float]:
+    """IPD accuracy with view 2's `geometry` tensors, then its `features` tensors, permuted over the proposals.
+
+    geometry / features: name -> tensor (B, N, ...); `ipd_accuracy(inputs)` runs the pretext's encoder and head
+    on the union of both dicts (some permuted) and returns its IPD accuracy (%).
+    """
+    with torch.no_grad():
+        geo = {k: permute_view2(v, perms) for k, v in geometry.items()}
+        feat = {k: permute_view2(v, perms) for k, v in features.items()}
+        return {"ipd_acc_geometry_permuted": float(ipd_accuracy({**geo, **features})),
+                "ipd_acc_features_permuted": float(ipd_accuracy({**geometry, **feat}))}
+
+
+def shortcut_verdict(scalars: Dict[str, float]) -> Optional[str]:
+    """'backbone' / 'geometry' when that input alone solves the pretext (the other's permutation costs under
+    USED_MARGIN points at ipd_acc >= SOLVED_ACC), else None."""
+    acc = scalars.get("ipd_acc")
+    if acc is None or acc < SOLVED_ACC:
+        return None
+    if "ipd_acc_geometry_permuted" in scalars and acc - scalars["ipd_acc_geometry_permuted"] < USED_MARGIN:
+        return "backbone"
+    if "ipd_acc_features_permuted" in scalars and acc - scalars["ipd_acc_features_permuted"] < USED_MARGIN:
+        return "geometry"
+    return None
+
+
+class ShortcutMonitor:
+    """Counts training steps; `due()` every `interval` steps; `update(scalars)` logs one warning line when the
+    pretext is solved by one input alone, or still at chance after `warmup` steps (module docstring)."""
+
+    def __init__(self, interval: int = 50, warmup: int = 100, logger: Optional[logging.Logger] = None):
+        self.interval, self.warmup = int(interval), int(warmup)
+        self.logger = logger or logging.getLogger("pcdet_trail")
+        self.step = 0
+        self.warnings: List[str] = []
+
+    def due(self) -> bool:
+        """Advance one training step; True when this step gets the shortcut measure."""
+        self.step += 1
+        return self.interval > 0 and (self.step == 1 or self.step % self.interval == 0)
+
+    def update(self, scalars: Dict[str, float]) -> Optional[str]:
+        message = None
+        alone = shortcut_verdict(scalars)
+        chance = scalars.get("ipd_acc_chance", 0.0)
+        if alone is not None:
+            other = "TraIL / geometry" if alone == "backbone" else "backbone features"
+            message = (f"TraIL-Det pretext solved by the {alone} alone at step {self.step}: ipd_acc "
+                       f"{scalars['ipd_acc']:.1f} %, {scalars.get('ipd_acc_geometry_permuted', float('nan')):.1f} % "
+                       f"with view 2's geometry permuted, {scalars.get('ipd_acc_features_permuted', float('nan')):.1f} "
+                       f"% with its features permuted: the {other} are not used (docs/trail_method.md, 'Health')")
+        elif self.step >= self.warmup and scalars.get("ipd_acc", 100.0) < CHANCE_FACTOR * chance:
+            message = (f"TraIL-Det pretext still at chance after {self.step} steps: ipd_acc {scalars['ipd_acc']:.2f} % "
+                       f"(chance {chance:.2f} %): the views may be too hard (docs/trail_method.md, 'Health')")
+        if message is not None:
+            self.logger.warning(message)
+            self.warnings.append(message)
+        return message
+
+
+def pretext_health(records: Iterable[Dict[str, float]], total_steps: int) -> Dict[str, object]:
+    """The after-the-run health check from the logged scalars (dicts with 'step' and the shortcut measures).
+
+    descriptor_used: over the measures of the last half of the run, ipd_acc exceeds ipd_acc_geometry_permuted by
+    >= USED_MARGIN points on average; not_solved_early: every measure in the first EARLY_FRACTION of the steps has
+    ipd_acc < SOLVED_ACC. Returns both, the numbers behind them, and 'passed'.
+    """
+    measured = [r for r in records if "ipd_acc_geometry_permuted" in r and "step" in r]
+    if not measured:
+        raise ValueError("pretext_health: no shortcut measures in the scalars (MODEL.TRAIL.HEALTH.INTERVAL 0?)")
+    late = [r for r in measured if r["step"] > total_steps / 2] or measured[-1:]
+    early = [r for r in measured if r["step"] <= EARLY_FRACTION * total_steps]
+    gap = sum(r["ipd_acc"] - r["ipd_acc_geometry_permuted"] for r in late) / len(late)
+    feature_gap = sum(r["ipd_acc"] - r["ipd_acc_features_permuted"] for r in late) / len(late)
+    early_max = max((r["ipd_acc"] for r in early), default=float("nan"))
+    out = {"descriptor_used": gap >= USED_MARGIN, "geometry_gap": gap, "features_gap": feature_gap,
+           "not_solved_early": not early or early_max < SOLVED_ACC, "early_max_ipd_acc": early_max,
+           "final_ipd_acc": late[-1]["ipd_acc"], "measures": len(measured)}
+    out["passed"] = bool(out["descriptor_used"] and out["not_solved_early"])
+    return out

@@ -6,7 +6,10 @@
 * `bev_farthest_point_sample`: farthest point sampling with z set to 0 (pointnet2 semantics: squared
   distance, seeded at index 0), through `pcdet_trail.ops.pointnet2`;
 * `group_proposals`: the K first points (storage order) with d² < r² around each centre, pointnet2's
-  `ball_query`, plus a mask of the distinct, in-ball slots (the ball query pads with repeats).
+  `ball_query`, plus a mask of the distinct, in-ball slots (the ball query pads with repeats);
+* `ball_points`: every point of the view within r of each centre, the `cap` nearest when there are more
+  (what the TraIL is computed over, `MODEL.TRAIL.DESCRIPTOR.POINTS cloud`): nearest-first is a property of the
+  geometry, not of the storage order or of a random pool, so the same ball in two views gives the same points.
 
 The ground and ego masks only restrict where centres may be sampled: ground points stay in the
 backbone input and in the neighbour sets (as ProposalContrast, `det3d/datasets/pipelines/preprocess.py`).
@@ -18,6 +21,7 @@ from typing import Optional, Tuple, Union
 import numpy as np
 import torch
 
+from pcdet_trail.ops import neighbors
 from pcdet_trail.ops.pointnet2.pointnet2_batch import pointnet2_utils
 
 ArrayLike = Union[np.ndarray, torch.Tensor]
@@ -90,6 +94,30 @@ def group_proposals(pool_xyz: torch.Tensor, centers: torch.Tensor, radius: float
     earlier = torch.tril(torch.ones(nsample, nsample, dtype=torch.bool, device=idx.device), diagonal=-1)
     duplicate = (same & earlier).any(-1)  # (B, N, K): equals some earlier slot
     return idx, in_ball & ~duplicate
+
+
+def ball_points(points: torch.Tensor, batch_size: int, centers: torch.Tensor, radius: float,
+                cap: int) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The points of each view within `radius` of its centres, the `cap` nearest first.
+
+    points (M, 1 + C) with the batch index in column 0, centers (B, N, 3) -> xyz (B, N, cap, 3), valid (B, N, cap)
+    bool (d² < r², ascending d² along the last axis) and rows (B, N, cap) long row indices into `points`
+    (invalid slots repeat a valid row or point at the frame's first row).
+    """
+    if int(cap) < 1:
+        raise ValueError(f"ball_points: expected a positive cap, got {cap}")
+    batch_idx = points[:, 0].long()
+    xyz_out, valid_out, rows_out = [], [], []
+    for b in range(batch_size):  # loop over frames only
+        frame_rows = torch.nonzero(batch_idx == b, as_tuple=False)[:, 0]  # (M_b,)
+        if frame_rows.numel() == 0:
+            raise ValueError(f"ball_points: frame {b} of the batch has no points")
+        frame_xyz = points[frame_rows, 1:4].float().contiguous()  # (M_b, 3)
+        d2, idx = neighbors.knn(frame_xyz, centers[b].float().contiguous(), int(cap))  # (N, cap) each
+        xyz_out.append(frame_xyz[idx])  # (N, cap, 3)
+        valid_out.append(d2 < float(radius) * float(radius))
+        rows_out.append(frame_rows[idx])
+    return torch.stack(xyz_out), torch.stack(valid_out), torch.stack(rows_out)
 
 
 def gather_points(values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:

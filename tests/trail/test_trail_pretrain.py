@@ -106,7 +106,11 @@ def test_pretraining_steps_lower_the_loss(tiny_batch):
 @pytest.mark.parametrize("overrides", [
     {"DESCRIPTOR": {"ENABLED": False}},  # ProposalContrast-style baseline
     {"MAE": {"NUM_HEADS": 1, "NUM_LAYERS": 1, "D_MODEL": 64}},  # multi-head off
-    {"DESCRIPTOR": {"RING_RESTRICTED": True, "LEXSORT": False, "CENTER_ROW": "first", "NORMALIZE": "radius"}},
+    {"DESCRIPTOR": {"RING_RESTRICTED": True, "LEXSORT": False, "CENTER_ROW": "first", "NORMALIZE": "radius",
+                    "POINTS": "slots"}},
+    {"DESCRIPTOR": {"RING_RESTRICTED": True}},  # R-TraIL over the whole ball (POINTS cloud)
+    {"DESCRIPTOR": {"ROWS": "point", "NORMALIZE": "proposal_max"}},
+    {"DESCRIPTOR": {"ROWS": "tokens", "RESIZE": [24, 7]}},
 ])
 def test_cfg_variants_run(tiny_batch, overrides):
     cfg, dataset, batch = tiny_batch
@@ -155,7 +159,16 @@ def test_bad_trail_cfg_is_a_one_line_error(tiny_batch):
     cfg, dataset, _ = tiny_batch
     model_cfg = copy.deepcopy(cfg.MODEL)
     model_cfg.TRAIL.DESCRIPTOR.RESIZE = [8, 7]
-    with pytest.raises(ConfigError, match="RESIZE: expected \\[NSAMPLE, width\\]"):
+    with pytest.raises(ConfigError, match="RESIZE: expected \\[rows, width\\] with rows = NSAMPLE=16 for ROWS rank"):
+        build_network(model_cfg, 3, dataset)
+    for key, value, message in (("POINTS", "ball", "POINTS: expected one of"), ("ROWS", "pairs", "ROWS: expected one of")):
+        model_cfg = copy.deepcopy(cfg.MODEL)
+        model_cfg.TRAIL.DESCRIPTOR[key] = value
+        with pytest.raises(ConfigError, match=message):
+            build_network(model_cfg, 3, dataset)
+    model_cfg = copy.deepcopy(cfg.MODEL)
+    model_cfg.TRAIL.DESCRIPTOR.update({"ROWS": "point", "RESIZE": [16, 5]})
+    with pytest.raises(ConfigError, match="ROWS point gives each neighbour its own k=7 distances"):
         build_network(model_cfg, 3, dataset)
     model_cfg = copy.deepcopy(cfg.MODEL)
     model_cfg.DENSE_HEAD = EasyDict({"NAME": "AnchorHeadSingle"})
@@ -164,12 +177,13 @@ def test_bad_trail_cfg_is_a_one_line_error(tiny_batch):
 
 
 def test_descriptor_nsample_computes_the_trail_over_a_larger_ball_sample(tiny_batch):
-    """DESCRIPTOR.NSAMPLE: a second ball query of K_t points, whose lexsorted TraIL is resized to (NSAMPLE, W)."""
+    """DESCRIPTOR.POINTS pool: a second ball query of K_t = NSAMPLE points of the pool, whose lexsorted TraIL is
+    resized to RESIZE."""
     from pcdet_trail.trail.descriptor import trail_descriptor
 
     cfg, dataset, batch = tiny_batch
     model_cfg = copy.deepcopy(cfg.MODEL)
-    model_cfg.TRAIL.DESCRIPTOR.NSAMPLE = 64
+    model_cfg.TRAIL.DESCRIPTOR.update({"NSAMPLE": 64, "POINTS": "pool"})
     model = build_network(model_cfg, len(cfg.CLASS_NAMES), dataset)
     model.eval()
     with torch.no_grad():
@@ -189,8 +203,60 @@ def test_descriptor_nsample_computes_the_trail_over_a_larger_ball_sample(tiny_ba
         ret, _, _ = model(_copy(batch))
     assert torch.isfinite(ret["loss"])
     model_cfg.TRAIL.DESCRIPTOR.LEXSORT = False  # slot-aligned rows need the TraIL over the slots themselves
-    with pytest.raises(ConfigError, match="DESCRIPTOR.NSAMPLE: expected an int >= 2 \\(and LEXSORT True"):
+    with pytest.raises(ConfigError, match="POINTS pool needs NSAMPLE >= 2 and LEXSORT True"):
         build_network(model_cfg, 3, dataset)
+
+
+def test_default_trail_is_computed_over_the_nearest_points_of_the_whole_view(tiny_batch):
+    """DESCRIPTOR.POINTS cloud (the default): the TraIL's points are every point of the view within RADIUS, the
+    NSAMPLE nearest first, read from batch_dict['points'] itself (not from the random neighbour pool)."""
+    cfg, dataset, batch = tiny_batch
+    model_cfg = copy.deepcopy(cfg.MODEL)
+    model_cfg.TRAIL.DESCRIPTOR.NSAMPLE = 48
+    model = build_network(model_cfg, len(cfg.CLASS_NAMES), dataset)
+    assert model.trail_cfg.desc_points == "cloud"
+    model.eval()
+    with torch.no_grad():
+        batch_dict = model.run_backbone(_copy(batch))
+        group = model.group(batch_dict)
+    centers, xyz, valid = group["centers"], group["trail_points"], group["trail_valid"]
+    assert xyz.shape == centers.shape[:2] + (48, 3)
+    d = (xyz - centers[:, :, None]).norm(dim=-1)  # (B, N, 48)
+    assert bool((d[valid] < 1.0).all()) and bool((d[~valid] >= 1.0 - 1e-6).all())
+    assert bool((d[:, :, 1:] >= d[:, :, :-1] - 1e-6).all())  # nearest first
+    frame = batch_dict["points"][batch_dict["points"][:, 0] == 0, 1:4]
+    inside = ((frame[None] - centers[0, :, None]).norm(dim=-1) < 1.0).sum(-1)  # (N,) points of each ball
+    assert torch.equal(valid[0].sum(-1), inside.clamp_max(48))
+
+
+def test_shortcut_measure_is_logged_and_does_not_change_training(tiny_batch):
+    """HEALTH.INTERVAL: every N steps the IPD accuracy with view 2's geometry / features permuted is logged; the
+    extra passes leave the step itself as it was (same loss, same weights after the step)."""
+    cfg, dataset, batch = tiny_batch
+    states, logs = [], []
+    for interval in (0, 1):
+        model_cfg = copy.deepcopy(cfg.MODEL)
+        model_cfg.TRAIL.HEALTH = EasyDict({"INTERVAL": interval, "WARMUP": 1})
+        torch.manual_seed(0)
+        model = build_network(model_cfg, len(cfg.CLASS_NAMES), dataset)
+        model.train()
+        optimizer = torch.optim.SGD(model.parameters(), lr=1e-2)
+        for _ in range(2):
+            torch.manual_seed(1)
+            ret, tb_dict, _ = model(_copy(batch))
+            optimizer.zero_grad()
+            ret["loss"].backward()
+            optimizer.step()
+        states.append({k: v.clone() for k, v in model.state_dict().items()})
+        logs.append(tb_dict)
+    assert "ipd_acc_geometry_permuted" not in logs[0]
+    measured = logs[1]
+    assert {"ipd_acc_geometry_permuted", "ipd_acc_features_permuted", "ipd_acc_chance"} <= set(measured)
+    for key in ("ipd_acc_geometry_permuted", "ipd_acc_features_permuted"):
+        assert 0.0 <= measured[key] <= 100.0
+    assert measured["ipd_acc_chance"] == pytest.approx(100.0 / (2 * 128 - 1))
+    assert measured["loss_ds"] == logs[0]["loss_ds"]
+    assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
 
 
 def test_point_backbone_variant_runs(kitti_root):

@@ -20,8 +20,14 @@ IPD + ICS losses. `MODEL.TRAIL` keys (defaults in `TrailPretrainConfig`):
     DESCRIPTOR: {ENABLED True (False = ProposalContrast-style baseline, backbone features only), K 7,
                  LEXSORT True, NORMALIZE none, RING_RESTRICTED False (R-TraIL), NUM_BEAMS 64, RESIZE [16, 7],
                  CENTER_ROW mean (mean of the rows | first: row 0 of the ball, usually the centre's own row;
-                 point-aligned without lexsort), NSAMPLE null (points of the ball the TraIL is computed over, by
-                 a second ball query; null: the NSAMPLE neighbour slots; its valid rows are resized to RESIZE)},
+                 point-aligned without lexsort),
+                 POINTS cloud (the points the TraIL is computed over: cloud = every point of the view within RADIUS,
+                 the NSAMPLE nearest when there are more, the paper's "K points of the ball" | pool = the first
+                 NSAMPLE of a ball query over the random neighbour pool | slots = the NSAMPLE neighbour slots),
+                 NSAMPLE 256 (the cap of POINTS cloud / pool; the valid rows are resized to RESIZE),
+                 ROWS rank (how the TraIL meets the neighbour tokens, trail/rows.py: rank | point | tokens)},
+    HEALTH: {INTERVAL 50 (steps between shortcut measures, 0 = off), WARMUP 100 (steps before the "at chance"
+             warning)} (trail/health.py, `ShortcutMonitor`),
     MAE: {D_MODEL null (= the width of P*, no input projection), ATTN_CHANNELS null (Q/K/V width D, = D_MODEL; the
           shipped cfgs use 128, ProposalContrast's encoder width C/4), NUM_LAYERS 3, NUM_HEADS 4 (1 = multi-head off), FFN_CHANNELS null
           (= 2 D_MODEL), DROPOUT 0.0, RELATIVE_TO input (x_n - x_c of the input | layer: of each layer's query)},
@@ -40,6 +46,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Dict, Optional, Tuple
 
+import contextlib
+
 import torch
 import torch.nn as nn
 
@@ -47,18 +55,21 @@ from pcdet_trail.trail import proposals, transfer  # noqa: F401  (transfer regis
 from pcdet_trail.trail.bev_sampling import bev_bilinear_sample, bev_stride, point_feature_interpolate
 from pcdet_trail.trail.descriptor import ring_index, trail_descriptor
 from pcdet_trail.trail.heads import DSHead
-from pcdet_trail.trail.health import CollapseMonitor, health_scalars
+from pcdet_trail.trail.health import (CollapseMonitor, ShortcutMonitor, health_scalars, shortcut_accuracies,
+                                      view2_permutations)
 from pcdet_trail.trail.losses import DSLoss
 from pcdet_trail.trail.mae import TrailMAE
 from pcdet_trail.trail.pc_encoder import ProposalContrastEncoder
+from pcdet_trail.trail.rows import ROWS_MODES, point_rows
 from pcdet_trail.utils.errors import ConfigError
 
 from .detector3d_template import Detector3DTemplate
 
 _BLOCK_KEYS = {
-    "": {"NSAMPLE", "RADIUS", "NEIGHBOUR_POOL", "ENCODER", "DESCRIPTOR", "MAE", "HEAD", "LOSS"},
+    "": {"NSAMPLE", "RADIUS", "NEIGHBOUR_POOL", "ENCODER", "DESCRIPTOR", "MAE", "HEAD", "LOSS", "HEALTH"},
     "DESCRIPTOR": {"ENABLED", "K", "LEXSORT", "NORMALIZE", "RING_RESTRICTED", "NUM_BEAMS", "RESIZE", "CENTER_ROW",
-                   "NSAMPLE"},
+                   "NSAMPLE", "POINTS", "ROWS"},
+    "HEALTH": {"INTERVAL", "WARMUP"},
     "MAE": {"D_MODEL", "ATTN_CHANNELS", "NUM_LAYERS", "NUM_HEADS", "FFN_CHANNELS", "DROPOUT", "RELATIVE_TO"},
     "HEAD": {"HIDDEN", "EMBED", "NUM_PROTOTYPES"},
     "LOSS": {"ALPHA", "BETA", "TEMPERATURE", "EPSILON", "ITERATIONS", "ICS_TEMPERATURE", "IPD_FORM"},
@@ -88,7 +99,11 @@ class TrailPretrainConfig:
     num_beams: int = 64
     resize: Tuple[int, int] = (16, 7)
     center_row: str = "mean"
-    desc_nsample: Optional[int] = None  # points of the ball the TraIL is computed over (None: the NSAMPLE slots)
+    desc_points: str = "cloud"  # what the TraIL is computed over: cloud | pool | slots
+    desc_nsample: int = 256  # the cap of desc_points cloud / pool
+    rows: str = "rank"  # how the TraIL meets the neighbour tokens (trail/rows.py)
+    health_interval: int = 50
+    health_warmup: int = 100
     mae: Dict[str, Any] = field(default_factory=dict)
     head: Dict[str, Any] = field(default_factory=dict)
     loss: Dict[str, Any] = field(default_factory=dict)
@@ -105,27 +120,61 @@ class TrailPretrainConfig:
                   num_beams=int(desc.get("NUM_BEAMS", 64)),
                   resize=tuple(int(x) for x in desc.get("RESIZE", (16, 7))),
                   center_row=str(desc.get("CENTER_ROW", "mean")),
-                  desc_nsample=None if desc.get("NSAMPLE") is None else int(desc["NSAMPLE"]),
+                  desc_points=str(desc.get("POINTS", "cloud")),
+                  desc_nsample=int(desc.get("NSAMPLE") or 256), rows=str(desc.get("ROWS", "rank")),
+                  health_interval=int(_block(top.get("HEALTH"), "HEALTH").get("INTERVAL", 50)),
+                  health_warmup=int(_block(top.get("HEALTH"), "HEALTH").get("WARMUP", 100)),
                   mae=_block(top.get("MAE"), "MAE"), head=_block(top.get("HEAD"), "HEAD"),
                   loss=_block(top.get("LOSS"), "LOSS"))
-        if len(out.resize) != 2 or out.resize[0] != out.nsample:
-            raise ConfigError(f"MODEL.TRAIL.DESCRIPTOR.RESIZE: expected [NSAMPLE, width] (one TraIL row per "
-                              f"neighbour, NSAMPLE={out.nsample}), got {list(out.resize)}")
+        out._check_descriptor()
         if out.encoder not in ENCODERS:
             raise ConfigError(f"MODEL.TRAIL.ENCODER: expected one of {list(ENCODERS)}, got {out.encoder!r}")
         if out.center_row not in ("mean", "first"):
             raise ConfigError(f"MODEL.TRAIL.DESCRIPTOR.CENTER_ROW: expected 'mean' or 'first', got {out.center_row!r}")
-        if out.desc_nsample is not None and (out.desc_nsample < 2 or (out.desc_nsample != out.nsample
-                                                                       and not out.lexsort)):
-            raise ConfigError(f"MODEL.TRAIL.DESCRIPTOR.NSAMPLE: expected an int >= 2 (and LEXSORT True when it differs "
-                              f"from NSAMPLE={out.nsample}: the rows are then rank-aligned, not slot-aligned), got "
-                              f"{out.desc_nsample} with LEXSORT {out.lexsort}")
         if out.nsample < 2 or out.radius <= 0:
             raise ConfigError(f"MODEL.TRAIL: expected NSAMPLE >= 2 and RADIUS > 0, got {out.nsample}, {out.radius}")
         return out
 
+    def _check_descriptor(self) -> None:
+        where = "MODEL.TRAIL.DESCRIPTOR"
+        if self.desc_points not in DESCRIPTOR_POINTS:
+            raise ConfigError(f"{where}.POINTS: expected one of {list(DESCRIPTOR_POINTS)}, got {self.desc_points!r}")
+        if self.rows not in ROWS_MODES:
+            raise ConfigError(f"{where}.ROWS: expected one of {list(ROWS_MODES)}, got {self.rows!r}")
+        if len(self.resize) != 2 or (self.rows == "rank" and self.resize[0] != self.nsample):
+            raise ConfigError(f"{where}.RESIZE: expected [rows, width] with rows = NSAMPLE={self.nsample} for ROWS "
+                              f"rank (one TraIL row per neighbour slot), got {list(self.resize)}")
+        if self.rows == "point" and self.resize[1] != self.k:
+            raise ConfigError(f"{where}.RESIZE: ROWS point gives each neighbour its own k={self.k} distances; "
+                              f"expected width {self.k}, got {list(self.resize)}")
+        if self.desc_points != "slots" and (self.desc_nsample < 2 or not self.lexsort):
+            raise ConfigError(f"{where}: POINTS {self.desc_points} needs NSAMPLE >= 2 and LEXSORT True (its rows are "
+                              f"rank-aligned, not slot-aligned), got NSAMPLE {self.desc_nsample}, LEXSORT {self.lexsort}")
+        if self.rows == "tokens" and self.encoder == "proposalcontrast":
+            raise ConfigError(f"{where}.ROWS tokens: the rows have no position, and ENCODER proposalcontrast needs one "
+                              f"per neighbour; use ROWS rank / point or ENCODER mae")
+
+    @property
+    def tokens(self) -> int:
+        """Neighbour tokens per proposal: the RESIZE rows (ROWS tokens) or the NSAMPLE slots."""
+        return self.resize[0] if self.use_trail and self.rows == "tokens" else self.nsample
+
 
 ENCODERS = ("mae", "proposalcontrast")
+
+
+@contextlib.contextmanager
+def _kept_state(module: nn.Module):
+    """Restores every parameter and buffer of `module` on exit (a pass without gradients may still move the
+    BatchNorm statistics or renormalise weights in place)."""
+    saved = {name: t.detach().clone() for name, t in module.state_dict().items()}
+    try:
+        yield
+    finally:
+        with torch.no_grad():
+            for name, t in module.state_dict().items():
+                t.copy_(saved[name])
+DESCRIPTOR_POINTS = ("cloud", "pool", "slots")
 
 
 class TrailPretrain(Detector3DTemplate):
@@ -146,6 +195,7 @@ class TrailPretrain(Detector3DTemplate):
         channels = self._backbone_channels()
         self._build_trail_modules(channels)
         self.collapse_monitor = CollapseMonitor()  # warns when the embedding collapses (trail/health.py)
+        self.shortcut_monitor = ShortcutMonitor(self.trail_cfg.health_interval, self.trail_cfg.health_warmup)
 
     def _backbone_channels(self) -> int:
         """C of `spatial_features_2d` (OpenPCDet's `num_bev_features`) or of `point_features`."""
@@ -206,13 +256,35 @@ class TrailPretrain(Detector3DTemplate):
         idx, valid = proposals.group_proposals(pool_xyz, centers, self.trail_cfg.radius, self.trail_cfg.nsample)
         group = {"centers": centers, "pool_xyz": pool_xyz, "idx": idx, "valid": valid,
                  "neighbours": proposals.gather_points(pool_xyz, idx)}
-        desc_nsample = self.trail_cfg.desc_nsample
-        if self.trail_cfg.use_trail and desc_nsample not in (None, self.trail_cfg.nsample):
-            # the TraIL's own, larger sample of the ball: the first K_t points of a random pool are a random
-            # subset, and the PDD of 16 of them changes from view to view (benchmarks/pretext_shortcut.py)
-            t_idx, t_valid = proposals.group_proposals(pool_xyz, centers, self.trail_cfg.radius, desc_nsample)
-            group.update(trail_idx=t_idx, trail_valid=t_valid, trail_points=proposals.gather_points(pool_xyz, t_idx))
+        if self.trail_cfg.use_trail:
+            group.update(self.trail_ball(batch_dict, group))
         return group
+
+    def trail_ball(self, batch_dict: dict, group: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+        """The points the TraIL is computed over (DESCRIPTOR.POINTS): {'trail_points' (B, N, K_t, 3),
+        'trail_valid' (B, N, K_t), 'trail_rings' (B, N, K_t) with RING_RESTRICTED}. The 16 slots of a random pool
+        are a random subset of the ball, drawn again in each view, and so is their PDD
+        (benchmarks/pretext_shortcut.py); `cloud` takes the nearest points of the whole view instead."""
+        cfg, centers = self.trail_cfg, group["centers"]
+        if cfg.desc_points == "cloud":
+            xyz, valid, rows = proposals.ball_points(batch_dict["points"], centers.shape[0], centers, cfg.radius,
+                                                     cfg.desc_nsample)
+            out = {"trail_points": xyz, "trail_valid": valid}
+            if cfg.ring_restricted:  # rings over each view's own points
+                rings = torch.zeros(batch_dict["points"].shape[0], dtype=torch.long, device=xyz.device)
+                for b in range(centers.shape[0]):
+                    in_frame = batch_dict["points"][:, 0].long() == b
+                    rings[in_frame] = ring_index(batch_dict["points"][in_frame, 1:4], num_beams=cfg.num_beams)
+                out["trail_rings"] = rings[rows]
+            return out
+        idx, valid, pool = group["idx"], group["valid"], group["pool_xyz"]
+        if cfg.desc_points == "pool":  # the first K_t points of the pool's ball (storage order)
+            idx, valid = proposals.group_proposals(pool, centers, cfg.radius, cfg.desc_nsample)
+        out = {"trail_points": proposals.gather_points(pool, idx), "trail_valid": valid}
+        if cfg.ring_restricted:  # rings over each view's neighbour pool (its centres + a random point subset)
+            rings = torch.stack([ring_index(frame, num_beams=cfg.num_beams) for frame in pool])  # (B, P)
+            out["trail_rings"] = torch.gather(rings, 1, idx.reshape(idx.shape[0], -1)).reshape(idx.shape)
+        return out
 
     def sample_features(self, batch_dict: dict, xyz: torch.Tensor) -> torch.Tensor:
         """Backbone features at xyz (B, Q, 3) -> (B, Q, C)."""
@@ -224,46 +296,62 @@ class TrailPretrain(Detector3DTemplate):
         return point_feature_interpolate(batch_dict["point_coords"], batch_dict["point_features"], xyz)
 
     def trail_rows(self, group: Dict[str, torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
-        """TraIL of each ball: rows (B, N, K, W_t) aligned with the K neighbour slots (rank-aligned with lexsort),
-        centre row (B, N, W_t). Computed over the K slots, or over DESCRIPTOR.NSAMPLE points of the ball."""
+        """TraIL of each ball (computed over `trail_ball`'s points, resized to RESIZE): the rows that meet the
+        neighbour tokens (B, N, T, W_t) (DESCRIPTOR.ROWS, trail/rows.py) and the centre row (B, N, W_t)."""
         cfg = self.trail_cfg
         batch, num, nsample, _ = group["neighbours"].shape
-        points, valid, idx = (group.get("trail_points", group["neighbours"]), group.get("trail_valid", group["valid"]),
-                              group.get("trail_idx", group["idx"]))  # (B, N, K_t, 3), (B, N, K_t), (B, N, K_t)
+        points, valid = group["trail_points"], group["trail_valid"]  # (B, N, K_t, 3), (B, N, K_t)
         sample = points.shape[2]  # K_t
-        ring_ids = None
-        if cfg.ring_restricted:  # rings over each view's neighbour pool (its centres + a random point subset)
-            rings = torch.stack([ring_index(frame, num_beams=cfg.num_beams) for frame in group["pool_xyz"]])
-            ring_ids = torch.gather(rings, 1, idx.reshape(batch, -1)).reshape(batch * num, sample)
+        rings = group.get("trail_rings")
+        ring_ids = None if rings is None else rings.reshape(batch * num, sample)
         with torch.no_grad():  # with lexsort, the valid rows are stretched to RESIZE[0] (rank-aligned rows)
             trail = trail_descriptor(points.reshape(batch * num, sample, 3), valid.reshape(batch * num, sample),
                                      k=cfg.k, lexsort=cfg.lexsort, normalize=cfg.normalize, ring_ids=ring_ids,
-                                     out_size=cfg.resize, radius=cfg.radius)  # (B*N, K, W_t)
-            trail = trail.reshape(batch, num, nsample, cfg.resize[1])
-        centre = trail.mean(dim=2) if cfg.center_row == "mean" else trail[:, :, 0]
+                                     out_size=cfg.resize, radius=cfg.radius)  # (B*N, R, W_t)
+            trail = trail.reshape(batch, num, cfg.resize[0], cfg.resize[1])
+            centre = trail.mean(dim=2) if cfg.center_row == "mean" else trail[:, :, 0]
+            if cfg.rows == "point":  # each neighbour slot's own row within the ball
+                own = point_rows(group["neighbours"].reshape(batch * num, nsample, 3),
+                                 points.reshape(batch * num, sample, 3), valid.reshape(batch * num, sample), cfg.k)
+                trail = own.reshape(batch, num, nsample, cfg.k) * group["valid"][..., None]
+                if cfg.normalize == "radius":
+                    trail = trail / cfg.radius
+                elif cfg.normalize == "proposal_max":
+                    trail = trail / trail.flatten(2).amax(-1).clamp_min(1e-12)[..., None, None]
         return trail, centre
 
     def backbone_proposal_features(self, batch_dict: dict,
                                    group: Dict[str, torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
-        """Backbone features F at the centres (B, N, C) and at their K neighbours (B, N, K, C)."""
+        """Backbone features F at the centres (B, N, C) and at their T neighbour tokens (B, N, T, C): the K slots,
+        or with ROWS tokens the centre's feature once per TraIL row."""
         batch, num, nsample, _ = group["neighbours"].shape
+        if self.trail_cfg.tokens != nsample:  # ROWS tokens: the rows are the neighbours
+            centre = self.sample_features(batch_dict, group["centers"])  # (B, N, C)
+            return centre, centre[:, :, None].expand(-1, -1, self.trail_cfg.tokens, -1)
         query = torch.cat([group["centers"][:, :, None], group["neighbours"]], dim=2)  # (B, N, 1 + K, 3)
         feats = self.sample_features(batch_dict, query.reshape(batch, -1, 3)).reshape(batch, num, 1 + nsample, -1)
         return feats[:, :, 0], feats[:, :, 1:]
+
+    def token_valid(self, group: Dict[str, torch.Tensor]) -> torch.Tensor:
+        """(B, N, T) bool: which neighbour tokens exist (every resized row with ROWS tokens)."""
+        valid = group["valid"]
+        if self.trail_cfg.tokens == valid.shape[2]:
+            return valid
+        return valid.new_ones(valid.shape[:2] + (self.trail_cfg.tokens,))
 
     def proposal_features(self, batch_dict: dict, group: Dict[str, torch.Tensor],
                           trail: Optional[Tuple[torch.Tensor, torch.Tensor]],
                           backbone: Optional[Tuple[torch.Tensor, torch.Tensor]] = None
                           ) -> Tuple[torch.Tensor, torch.Tensor]:
         """P*: x_c (B*N, D), x_n (B*N, K, D) after the input projection (`backbone`: F if already sampled)."""
-        batch, num, nsample, _ = group["neighbours"].shape
         x_c, x_n = backbone if backbone is not None else self.backbone_proposal_features(batch_dict, group)
+        batch, num, tokens = x_n.shape[:3]
         if trail is not None:
             rows, centre = trail
             x_c = torch.cat([x_c, centre.to(x_c.dtype)], dim=-1)
             x_n = torch.cat([x_n, rows.to(x_n.dtype)], dim=-1)
         x_c, x_n = self.trail_input(x_c), self.trail_input(x_n)
-        return x_c.reshape(batch * num, -1), x_n.reshape(batch * num, nsample, -1)
+        return x_c.reshape(batch * num, -1), x_n.reshape(batch * num, tokens, -1)
 
     def embed(self, x_c: torch.Tensor, x_n: torch.Tensor, valid: torch.Tensor, batch: int,
               rel_pos: Optional[torch.Tensor] = None):
@@ -292,9 +380,11 @@ class TrailPretrain(Detector3DTemplate):
         group = self.group(batch_dict)
         trail = self.trail_rows(group) if self.trail_cfg.use_trail else None
         backbone = self.backbone_proposal_features(batch_dict, group)
-        x_c, x_n = self.proposal_features(batch_dict, group, trail, backbone)
-        rel_pos = (group["centers"][:, :, None] - group["neighbours"]).reshape(x_n.shape[0], x_n.shape[1], 3)
-        z, s = self.embed(x_c, x_n, group["valid"], group["centers"].shape[0], rel_pos)
+        inputs = self.pretext_inputs(group, trail, backbone)
+        shortcut = {}
+        if self.training and self.shortcut_monitor.due():  # before the step's own pass: that one is differentiated
+            shortcut = self.shortcut_scalars(batch_dict, group, inputs)
+        z, s = self.embed_inputs(batch_dict, group, inputs)
         loss, tb_dict = self.compute_loss(z, s)
         tb_dict = {k: (v.item() if isinstance(v, torch.Tensor) else v) for k, v in tb_dict.items()}
         tb_dict["trail_valid_neighbours"] = group["valid"].float().sum(-1).mean().item()
@@ -303,4 +393,48 @@ class TrailPretrain(Detector3DTemplate):
                                       batch_dict.get("trail_center_on_plane", None)))
         if self.training:
             self.collapse_monitor.update(tb_dict)
+            if shortcut:
+                tb_dict.update(shortcut)
+                self.shortcut_monitor.update(tb_dict)
         return {"loss": loss}, tb_dict, {}
+
+    # ----------------------------------------------------------------------------------------- health
+    def pretext_inputs(self, group: Dict[str, torch.Tensor], trail: Optional[Tuple[torch.Tensor, torch.Tensor]],
+                       backbone: Tuple[torch.Tensor, torch.Tensor]) -> Dict[str, torch.Tensor]:
+        """What the encoder sees, by input group, each (B, N, ...): backbone 'x_c', 'x_n'; geometry 'valid',
+        'rel_pos' (centre - neighbour, None with ROWS tokens) and the TraIL 'rows', 'centre_row'."""
+        inputs = {"x_c": backbone[0], "x_n": backbone[1], "valid": self.token_valid(group)}
+        if self.trail_cfg.tokens == group["neighbours"].shape[2]:
+            inputs["rel_pos"] = group["centers"][:, :, None] - group["neighbours"]  # (B, N, K, 3)
+        if trail is not None:
+            inputs["rows"], inputs["centre_row"] = trail
+        return inputs
+
+    def embed_inputs(self, batch_dict: dict, group: Dict[str, torch.Tensor],
+                     inputs: Dict[str, torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
+        """`pretext_inputs` -> z, s of `embed`."""
+        trail = (inputs["rows"], inputs["centre_row"]) if "rows" in inputs else None
+        x_c, x_n = self.proposal_features(batch_dict, group, trail, (inputs["x_c"], inputs["x_n"]))
+        rel_pos = inputs.get("rel_pos")
+        if rel_pos is not None:
+            rel_pos = rel_pos.reshape(x_n.shape[0], x_n.shape[1], 3)
+        return self.embed(x_c, x_n, inputs["valid"], group["centers"].shape[0], rel_pos)
+
+    def shortcut_scalars(self, batch_dict: dict, group: Dict[str, torch.Tensor],
+                         inputs: Dict[str, torch.Tensor]) -> Dict[str, float]:
+        """IPD accuracy with view 2's geometry, then its backbone features, permuted (trail/health.py). The head's
+        state (BatchNorm statistics, the prototypes it renormalises in place) is restored afterwards, so training
+        does not change with INTERVAL."""
+        batch, num = group["centers"].shape[:2]
+        perms = view2_permutations(batch, num, self.shortcut_monitor.step, group["centers"].device)
+        geometry = {k: v for k, v in inputs.items() if k in ("valid", "rel_pos", "rows", "centre_row")}
+        features = {"x_c": inputs["x_c"], "x_n": inputs["x_n"]}
+
+        def accuracy(permuted: Dict[str, torch.Tensor]) -> float:
+            with _kept_state(self.trail_head):
+                z, s = self.embed_inputs(batch_dict, group, permuted)
+                return self.compute_loss(z, s)[1]["ipd_acc"]
+
+        out = shortcut_accuracies(accuracy, geometry, features, perms)
+        out["ipd_acc_chance"] = 100.0 / max(1, batch * num - 1)  # one positive among the 2N - 1 other rows
+        return out
