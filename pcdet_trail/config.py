@@ -29,11 +29,17 @@ OPTIONAL_KEYS = {
     "DATA_CONFIG.UNLABELED": False,
     "DATA_CONFIG.SHIFT_COOR": [0.0, 0.0, 0.0],  # ST3D's convention: --set DATA_CONFIG.SHIFT_COOR 0,0,1.6
     "DATA_CONFIG.TRAIL_VIEWS.ENABLED": True,
+    "DATA_CONFIG.TRAIL_VIEWS.PRESET": "",  # a name of pcdet_trail/trail/views.py::VIEW_PRESETS, e.g. mild
     "OPTIMIZATION.SKIP_NONFINITE_LOSS": False,
     "OPTIMIZATION.FIND_UNUSED_PARAMETERS": False,
     "OPTIMIZATION.EMA_DECAY": 0.0,  # a weight average saved beside each checkpoint (engine/ema.py); 0: off
     "OPTIMIZATION.LR_SCALE": {},  # --set OPTIMIZATION.LR_SCALE backbone_3d:0.1,backbone_2d:0.1
     "MODEL.TRAIL.ENCODER": "mae",  # TraIL-Det cfgs older than the key: --set MODEL.TRAIL.ENCODER proposalcontrast
+    "MODEL.TRAIL.DESCRIPTOR.POINTS": "cloud",  # what the TraIL is computed over (trail_pretrain.py)
+    "MODEL.TRAIL.DESCRIPTOR.ROWS": "rank",  # how the TraIL meets the neighbour tokens (trail/rows.py)
+    "MODEL.TRAIL.DESCRIPTOR.NSAMPLE": 256,
+    "MODEL.TRAIL.HEALTH.INTERVAL": 50,  # steps between two shortcut measures (trail/health.py)
+    "MODEL.TRAIL.HEALTH.WARMUP": 100,
 }
 
 
@@ -188,6 +194,8 @@ def cfg_from_list(cfg_list: Sequence[str], config: EasyDict) -> EasyDict:
         parts = key.split(".")
         node = config
         for depth, part in enumerate(parts[:-1]):
+            if isinstance(node, dict) and part not in node and key in OPTIONAL_KEYS:
+                node[part] = EasyDict()  # an optional key's block (e.g. MODEL.TRAIL.HEALTH) made on the way
             if not isinstance(node, dict) or part not in node:
                 raise ConfigError(f"--set {key}: unknown key '{'.'.join(parts[:depth + 1])}'")
             node = node[part]

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -168,3 +169,32 @@ def test_smoke_campaign_end_to_end_and_resume(tmp_path, capsys):
     assert after["metrics"]["last2"]["mAP_3d_R40"] == pytest.approx(sum(per_epoch) / 2)
     assert {k: v for k, v in after.items() if k != "metrics"} == {k: v for k, v in records[1].items()
                                                                  if k != "metrics"}
+
+
+@pytest.mark.slow
+def test_smoke_self_supervised_init_is_made_once_and_fingerprinted(tmp_path, monkeypatch):
+    """A TraIL-Det init: pre-trained through train.py (TrailPretrain, no labels), its backbone fine-tuned; the
+    result records the pre-training cfg's fingerprint, and a changed cfg refuses the stale result."""
+    from benchmarks.campaign import inits
+
+    work, results = tmp_path / "work", tmp_path / "results"
+    args = ["run", "--protocol", "smoke", "--plan", "main", "--inits", "trail", "--ratios", "0.2", "--seeds", "0",
+            "--jobs", "1", "--work", str(work), "--results", str(results)]
+    assert campaign_main(args) == 0
+    record = json.loads((results / "smoke" / "second_trail_r20_sub0_nui0.json").read_text())
+    fingerprint = record["init_fingerprint"]
+    assert len(fingerprint) == 64
+    made = sorted((work / "inits").glob("trail_s7_8_i4_*"))
+    assert [p.name for p in made] == [f"trail_s7_8_i4_{fingerprint[:10]}"]
+    assert record["init_checkpoint"]["file"] == f"<work>/inits/{made[0].name}/backbone.pth"
+    state = torch.load(made[0] / "backbone.pth", map_location="cpu", weights_only=False)["model_state"]
+    assert {k.split(".")[0] for k in state} == {"backbone_3d", "backbone_2d"}
+    assert "TrailPretrain" in (made[0] / "run.log").read_text()  # the self-supervised detector was trained
+    # ProposalContrast's variant of the same cfg is another pre-training
+    maker = inits.InitMaker(work, get_protocol("smoke"), lambda s, f: work, lambda *a: 0.0)
+    assert maker.fingerprint("proposalcontrast") != fingerprint and maker.fingerprint("scratch") is None
+
+    real_sets = inits.pretrain_sets
+    monkeypatch.setattr(inits, "pretrain_sets", lambda init: real_sets(init) + ["MODEL.TRAIL.DESCRIPTOR.K", "5"])
+    with pytest.raises(SystemExit, match="another cfg"):
+        campaign_main(args)

@@ -154,3 +154,15 @@ def test_one_resolver_for_cfg_files_bases_and_copies(tmp_path, monkeypatch):
     copy_cfg_file("cfgs/kitti_models/second.yaml", tmp_path)
     assert (tmp_path / "second.yaml").read_bytes() == second.read_bytes()
     assert dataset_module.ROOT_DIR is ROOT_DIR
+
+
+def test_set_makes_an_optional_keys_missing_block_on_the_way():
+    """MODEL.TRAIL.HEALTH.INTERVAL on a TraIL-Det cfg without a HEALTH block: the block is made; a typo is not."""
+    c = cfg_from_yaml_file(str(ROOT_DIR / "cfgs/trail_models/second_tiny_kitti.yaml"), EasyDict())
+    assert "HEALTH" not in c.MODEL.TRAIL
+    cfg_from_list(["MODEL.TRAIL.HEALTH.INTERVAL", "20", "MODEL.TRAIL.DESCRIPTOR.ROWS", "point"], c)
+    assert c.MODEL.TRAIL.HEALTH == {"INTERVAL": 20} and c.MODEL.TRAIL.DESCRIPTOR.ROWS == "point"
+    with pytest.raises(ConfigError, match="unknown key 'MODEL.TRAIL.HEALTHY'"):
+        cfg_from_list(["MODEL.TRAIL.HEALTHY.INTERVAL", "20"], c)
+    with pytest.raises(ConfigError, match="expected int"):
+        cfg_from_list(["MODEL.TRAIL.HEALTH.WARMUP", "soon"], c)

@@ -85,7 +85,11 @@ def commit_result(path: Path, spec: RunSpec, record: dict, lock: threading.Lock,
 def run(args: argparse.Namespace) -> int:
     store = ResultStore(Path(args.results))
     runner = Runner(get_protocol(args.protocol), Path(args.work), store, bootstrap=args.bootstrap)
-    todo = [s for s in plan_of(args) if not store.has(s)]
+    plan = plan_of(args)
+    for spec in plan:
+        if store.has(spec):  # a result of a self-supervised init counts only for the cfg it was made with
+            runner.check_fingerprint(spec, store.load(spec))
+    todo = [s for s in plan if not store.has(s)]
     if args.max_runs is not None:
         todo = todo[:args.max_runs]
     print(f"[campaign] {args.plan} on {args.protocol}: {len(todo)} runs to go", flush=True)

@@ -8,6 +8,12 @@
 * `random_reseed` (the negative control): the same two modules as built by a fresh random initialisation under
   torch seed 1000 + the run's nuisance seed; the run then differs from scratch of the same seeds only in the
   backbone's random init. It must sit at scratch within the noise.
+* `trail` / `proposalcontrast`: self-supervised pre-training (`TrailPretrain`, labels never read) of the shipped
+  `PRETRAIN_CFG` on the same frames as the positive control, `protocol.pretrain_iters` steps of one scene (two
+  views) each, seed 0; `proposalcontrast` is the label-efficiency driver's variant of the same cfg (descriptor
+  off, ProposalContrast's encoder). Their folder is named by the sha256 of the final pre-training cfg
+  (`fingerprint`), so a changed shipped cfg makes a new init instead of reusing a stale one, and every result
+  file records the fingerprint its init was made with.
 """
 from __future__ import annotations
 
@@ -21,6 +27,8 @@ from benchmarks.campaign.protocols import Protocol
 
 TRANSFERRED_MODULES = ("backbone_3d", "backbone_2d")
 RESEED_OFFSET = 1000
+PRETRAIN_CFG = "cfgs/trail_models/second_tiny_kitti.yaml"  # the pre-training of detector_cfg's backbone
+PRETRAIN_BATCH = 1  # scenes per step (each gives two views)
 
 
 def kept_state(model_state: Dict, modules=TRANSFERRED_MODULES) -> Dict:
@@ -48,6 +56,27 @@ def supervised_train_args(protocol: Protocol, data: Path, out_dir: Path) -> List
     return ["--cfg_file", protocol.detector_cfg, "--output_dir", str(out_dir), "--epochs", str(epochs),
             "--batch_size", str(protocol.batch), "--workers", "0", "--max_ckpt_save_num", "1",
             "--logger_iter_interval", "50", "--set", "DATA_CONFIG.DATA_PATH", str(data)]
+
+
+def pretrain_sets(init: str) -> List[str]:
+    """`--set` overrides of PRETRAIN_CFG that make the self-supervised init `init`."""
+    from benchmarks.label_efficiency import VARIANTS
+
+    if init not in PRETRAINED_INITS:
+        raise ValueError(f"{init}: not a self-supervised init ({', '.join(PRETRAINED_INITS)})")
+    return [str(x) for x in VARIANTS[init]]
+
+
+def pretrain_train_args(protocol: Protocol, init: str, data: Path, out_dir: Path) -> List[str]:
+    """scripts/train.py arguments of a self-supervised init's pre-training (labels never read)."""
+    train_frames = protocol.pretrain_frames // 2
+    epochs = max(1, math.ceil(protocol.pretrain_iters / math.ceil(train_frames / PRETRAIN_BATCH)))
+    return ["--cfg_file", PRETRAIN_CFG, "--output_dir", str(out_dir), "--epochs", str(epochs),
+            "--batch_size", str(PRETRAIN_BATCH), "--workers", "0", "--max_ckpt_save_num", "1",
+            "--logger_iter_interval", "50", "--set", "DATA_CONFIG.DATA_PATH", str(data), *pretrain_sets(init)]
+
+
+PRETRAINED_INITS = ("trail", "proposalcontrast")
 
 
 def random_backbone_state(cfg_file: str, data: Path, torch_seed: int) -> Dict:
@@ -88,21 +117,45 @@ class InitMaker:
             return self.supervised()
         if spec.init == "random_reseed":
             return self.random_reseed(spec.nuisance_seed)
-        raise SystemExit(f"campaign: error: init '{spec.init}' has no maker yet (scratch, supervised, random_reseed)")
+        if spec.init in PRETRAINED_INITS:
+            return self.pretrained(spec.init)
+        raise SystemExit(f"campaign: error: init '{spec.init}' has no maker (scratch, supervised, random_reseed, "
+                         f"{', '.join(PRETRAINED_INITS)})")
+
+    def fingerprint(self, init: str) -> Optional[str]:
+        """sha256 of the final pre-training cfg of a self-supervised init (data path left out), else None."""
+        if init not in PRETRAINED_INITS:
+            return None
+        from benchmarks.campaign.runner import cfg_sha256
+
+        return cfg_sha256(pretrain_train_args(self.protocol, init, Path("data"), Path("out")))
+
+    def pretrained_dir(self, init: str) -> Path:
+        p = self.protocol
+        return (self.work / "inits" /
+                f"{init}_s{p.pretrain_seed}_{p.pretrain_frames}_i{p.pretrain_iters}_{self.fingerprint(init)[:10]}")
+
+    def pretrained(self, init: str) -> Path:
+        out_dir = self.pretrained_dir(init)
+        data = self.data_for(self.protocol.pretrain_seed, self.protocol.pretrain_frames)
+        return self._trained_backbone(out_dir, pretrain_train_args(self.protocol, init, data, out_dir))
 
     def supervised_dir(self) -> Path:
         p = self.protocol
         return self.work / "inits" / f"supervised_s{p.pretrain_seed}_{p.pretrain_frames}_i{p.pretrain_iters}"
 
     def supervised(self) -> Path:
+        out_dir = self.supervised_dir()
+        data = self.data_for(self.protocol.pretrain_seed, self.protocol.pretrain_frames)
+        return self._trained_backbone(out_dir, supervised_train_args(self.protocol, data, out_dir))
+
+    def _trained_backbone(self, out_dir: Path, args: List[str]) -> Path:
+        """`out_dir/backbone.pth`: the transferred modules of train.py's last checkpoint (trained if missing)."""
         from pcdet_trail.utils.checkpoint import load_checkpoint
 
-        out_dir = self.supervised_dir()
         backbone = out_dir / "backbone.pth"
         if backbone.is_file():
             return backbone
-        data = self.data_for(self.protocol.pretrain_seed, self.protocol.pretrain_frames)
-        args = supervised_train_args(self.protocol, data, out_dir)
         ckpts = sorted((out_dir / "ckpt").glob("checkpoint_epoch_*.pth"),
                        key=lambda p: int(p.stem.rsplit("_", 1)[1]))
         epochs = int(args[args.index("--epochs") + 1])

@@ -162,9 +162,19 @@ class Runner:
             raise ValueError(f"{spec.run_id}: protocol {spec.protocol}, runner of {self.protocol.name}")
         known = self.store.load(spec)
         if known is not None:
+            self.check_fingerprint(spec, known)
             return known
         with run_lock(self.run_dir(spec)) as held:
             return self._run(spec) if held else None
+
+    def check_fingerprint(self, spec: RunSpec, record: Dict) -> None:
+        """A result of a self-supervised init counts only for the pre-training cfg it was made with."""
+        current = self.inits.fingerprint(spec.init)
+        if current is not None and record.get("init_fingerprint") != current:
+            raise SystemExit(f"campaign: error: {self.store.path(spec)} was fine-tuned from a '{spec.init}' "
+                             f"pre-training of another cfg (init_fingerprint {record.get('init_fingerprint')}, the "
+                             f"shipped cfg gives {current}); move that result file aside (or restore the cfg) "
+                             f"before running its plan again")
 
     def _run(self, spec: RunSpec) -> Dict:
         data = self.data_for(self.protocol.sim_seed, self.protocol.kitti_frames)
@@ -200,6 +210,7 @@ class Runner:
                 "subset_seed": spec.subset_seed, "nuisance_seed": spec.nuisance_seed,
                 "init_checkpoint": None if init is None else {"file": _portable(str(init), self.work),
                                                               "sha256": _sha256(init)},
+                "init_fingerprint": self.inits.fingerprint(spec.init),
                 "labelled_frames": self.protocol.labelled_frames(spec.ratio), "metrics": metrics,
                 "command": cmd_text(command), "threads": self.threads,
                 "cfg_sha256": cfg_sha256(args), "wall_s": round(wall, 1),
