@@ -39,6 +39,8 @@ DETECTOR_CFG = "cfgs/kitti_models/second_tiny.yaml"
 RESULTS = REPO / "benchmarks" / "results" / "pretext_screen"
 PRETRAIN_DATA = (7, 200)  # simulator seed, frames (the campaign's pre-training set: benchmarks/campaign/inits.py)
 PROBE_DATA = (21, 60)
+# the campaign's positive control (benchmarks/campaign/inits.py: SECOND-tiny trained with labels on PRETRAIN_DATA)
+SUPERVISED = REPO / "output" / "campaign" / "inits" / "supervised_s7_200_i400" / "backbone.pth"
 def _views(flip: bool, rot: float, scale: str) -> List[str]:
     """--set of the per-view augmentation (explicit keys: a cfg's own VIEW_AUG keys would override a PRESET)."""
     key = "DATA_CONFIG.TRAIL_VIEWS.VIEW_AUG."
@@ -57,6 +59,8 @@ SETTINGS: Dict[str, List[str]] = {
     "tokens": ["MODEL.TRAIL.DESCRIPTOR.ROWS", "tokens"],  # the resized rows are the neighbours
     "no_trail": ["MODEL.TRAIL.DESCRIPTOR.ENABLED", "False"],  # backbone features only (the control)
     "paper_rank": [*PAPER_VIEWS, "MODEL.TRAIL.DESCRIPTOR.ROWS", "rank"],
+    "paper_rank_norm": [*PAPER_VIEWS, "MODEL.TRAIL.DESCRIPTOR.ROWS", "rank", "MODEL.TRAIL.DESCRIPTOR.NORMALIZE",
+                        "proposal_max"],  # the views differ by a scale of 0.5-1.5: a scale-invariant TraIL
     "paper_point": [*PAPER_VIEWS, "MODEL.TRAIL.DESCRIPTOR.ROWS", "point"],
     "paper_slots": [*PAPER_VIEWS, "MODEL.TRAIL.DESCRIPTOR.POINTS", "slots"],
     "pc_views_rank": [*PC_VIEWS, "MODEL.TRAIL.DESCRIPTOR.ROWS", "rank"],
@@ -135,14 +139,19 @@ def screen(args) -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
     todo = [n for n in args.settings if not (RESULTS / f"{n}_i{args.steps}.json").is_file()]
     print(f"[screen] {len(todo)} settings to go: {' '.join(todo)}", flush=True)
-    reference = probe(work, {}, 1)["random init, seed 0"] if todo else None
+    reference, supervised = {}, {}
+    if todo:  # the references, probed in this invocation: a random init and the positive control's backbone
+        control = {"supervised": SUPERVISED} if SUPERVISED.is_file() else {}
+        probed = probe(work, control, 1)
+        reference, supervised = probed["random init, seed 0"], probed.get("supervised", {})
     for name in todo:
         run = pretrain(work, name, args.steps, args.interval)
         checked = health(run)
         probed = probe(work, {name: run["ckpt"]}, 0)[name]
         record = {"setting": name, "overrides": SETTINGS[name], "steps": args.steps, "interval": args.interval,
                   "command": run["command"], "wall_s": run["wall_s"], "health": checked,
-                  "probe": probed, "probe_random_init": reference, "pretrain_cfg": PRETRAIN_CFG,
+                  "probe": probed, "probe_random_init": reference, "probe_supervised": supervised,
+                  "pretrain_cfg": PRETRAIN_CFG,
                   "finished": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
         path = RESULTS / f"{name}_i{args.steps}.json"
         tmp = path.with_suffix(".json.tmp")
@@ -159,16 +168,18 @@ def screen(args) -> None:
 
 def report(results: Path = RESULTS) -> str:
     lines = ["| setting | steps | ipd_acc (end) | − geometry permuted | − features permuted | max ipd_acc, first 10 % "
-             "| health | probe Car AP | Ped AP | heading R² | offset R² | random init Car AP | pre-train min |",
-             "|---|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|"]
+             "| health | probe Car AP | Ped AP | heading R² | offset R² | random init Car AP | supervised Car AP "
+             "| pre-train min |",
+             "|---|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
     for path in sorted(results.glob("*.json")):
         r = json.loads(path.read_text())
-        v, p, ref = r["health"]["verdict"], r["probe"], r["probe_random_init"] or {}
+        v, p, ref, sup = r["health"]["verdict"], r["probe"], r["probe_random_init"] or {}, r.get("probe_supervised") or {}
         lines.append(f"| {r['setting']} | {r['steps']} | {v['final_ipd_acc']:.1f} | {v['geometry_gap']:.1f} | "
                      f"{v['features_gap']:.1f} | {v['early_max_ipd_acc']:.1f} | {'passed' if v['passed'] else 'failed'} "
                      f"| {p.get('Car_ap', float('nan')):.3f} | {p.get('Pedestrian_ap', float('nan')):.3f} | "
                      f"{p.get('heading_r2', float('nan')):.3f} | {p.get('offset_r2', float('nan')):.3f} | "
-                     f"{ref.get('Car_ap', float('nan')):.3f} | {r['wall_s'] / 60:.1f} |")
+                     f"{ref.get('Car_ap', float('nan')):.3f} | {sup.get('Car_ap', float('nan')):.3f} | "
+                     f"{r['wall_s'] / 60:.1f} |")
     return "\n".join(lines)
 
 

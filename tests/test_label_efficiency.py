@@ -423,12 +423,14 @@ def test_every_variant_and_view_setting_applies_to_the_shipped_pretraining_cfgs(
 
 def test_an_extra_variant_runs_alone_with_its_overrides(tmp_path):
     """`--variants trail_ball256 --ablations`: that variant's fine-tunes and pre-training only, with the TraIL over up
-    to 256 ball points from a pool of every point (DESCRIPTOR.NSAMPLE, NEIGHBOUR_POOL)."""
+    to 256 ball points from a pool of every point (DESCRIPTOR.POINTS pool, NSAMPLE, NEIGHBOUR_POOL)."""
     bench = le.Benchmark(le.parse_args(["--out", str(tmp_path), "--dry_run", "--variants", "trail_ball256",
                                         "--ablations", "--ratios", "0.2", "--seeds", "0", "1"]))
     assert bench.finetune_runs("second") == [("trail_ball256", 0.2, 0), ("trail_ball256", 0.2, 1)]
     assert bench.pretrain_variants("second") == ["trail_ball256"]
     sets = le.VARIANTS["trail_ball256"]
     assert dict(zip(sets[::2], sets[1::2])) == {"MODEL.TRAIL.NEIGHBOUR_POOL": "16384",
+                                                "MODEL.TRAIL.DESCRIPTOR.POINTS": "pool",
                                                 "MODEL.TRAIL.DESCRIPTOR.NSAMPLE": "256"}
+    assert le.VARIANTS["trail_slots"] == ["MODEL.TRAIL.DESCRIPTOR.POINTS", "slots"]  # the TraIL before 2026-12-24
     assert "trail_ball256" not in le.parse_args(["--out", str(tmp_path)]).ablations  # not a Table-3 default

@@ -2,7 +2,8 @@
 
 Driven by `DATA_CONFIG.TRAIL_VIEWS` and run by `DatasetTemplate.prepare_data` for every dataset (KITTI,
 Waymo, the simulator, users' folders) in training with `UNLABELED: True`; the block replaces
-`DATA_AUGMENTOR` there. The order follows ProposalContrast (`det3d/datasets/pipelines/preprocess.py`):
+`DATA_AUGMENTOR` there; its `PRESET` names one of `VIEW_PRESETS` (the cfg's own keys override it key by key).
+The order follows ProposalContrast (`det3d/datasets/pipelines/preprocess.py`):
 
 1. shared augmentation, once (flip x / y, rotation, scaling) -> the "base" cloud;
 2. centre restrictions on the base cloud: RANSAC road plane (a random `MARK_RATIO` of its points is
@@ -27,6 +28,7 @@ flattens the pairs, batch element b = 2·scene + view, and adds (besides the usu
 """
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
@@ -38,14 +40,60 @@ from .proposals import bev_farthest_point_sample, ego_mask, ransac_ground_mask
 
 _AUG_KEYS = {"FLIP_X", "FLIP_Y", "ROT_RANGE", "SCALE_RANGE", "TRANSLATE_STD", "DROPOUT", "MAX_POINTS"}
 _GROUND_KEYS = {"ENABLED", "DISTANCE_THRESHOLD", "MAX_TRIALS", "FIT_POINTS", "MARK_RATIO", "SEED"}
-_TOP_KEYS = {"ENABLED", "SHARED_AUG", "VIEW_AUG", "NUM_RESERVED", "CENTRAL_RATIO", "EGO_HALF_SIZE", "GROUND",
-             "NUM_PROPOSALS", "MAX_OVERLAP"}
+_TOP_KEYS = {"ENABLED", "PRESET", "SHARED_AUG", "VIEW_AUG", "NUM_RESERVED", "CENTRAL_RATIO", "EGO_HALF_SIZE",
+             "GROUND", "NUM_PROPOSALS", "MAX_OVERLAP"}
+_SUB_BLOCKS = ("SHARED_AUG", "VIEW_AUG", "GROUND")  # merged with a preset key by key; other keys replace
+
+# `DATA_CONFIG.TRAIL_VIEWS.PRESET`: named view settings, cfg-shaped; keys given in the cfg override them key by key
+_PC_SHARED = {"FLIP_X": True, "FLIP_Y": True, "ROT_RANGE": [-0.3925, 0.3925], "SCALE_RANGE": [0.95, 1.05],
+              "TRANSLATE_STD": [0.0, 0.0, 0.0]}
+_NO_VIEW_CHANGE = {"FLIP_X": False, "FLIP_Y": False, "ROT_RANGE": [0.0, 0.0], "SCALE_RANGE": [1.0, 1.0],
+                   "TRANSLATE_STD": [0.0, 0.0, 0.0]}
+VIEW_PRESETS: Dict[str, dict] = {
+    # ProposalContrast's released views (det3d/datasets/pipelines/preprocess.py, ssl_pretrain_voxelnet.py); its drop
+    # (a cloud over 120 000 points keeps 18 000 reserved + 102 000 random others per view, a smaller one every point)
+    # is DROPOUT 0 + MAX_POINTS 120 000 here: `_keep_after_dropout` keeps all others, capped at MAX_POINTS − reserved
+    "proposalcontrast": {"SHARED_AUG": dict(_PC_SHARED), "NUM_RESERVED": 18000,
+                         "VIEW_AUG": {"FLIP_X": True, "FLIP_Y": True, "ROT_RANGE": [-3.14159265, 3.14159265],
+                                      "SCALE_RANGE": [0.8, 1.25], "TRANSLATE_STD": [0.0, 0.0, 0.0], "DROPOUT": 0.0,
+                                      "MAX_POINTS": 120000}},
+    # TraIL-Det paper §4.1 (flips, [−π, π], [0.5, 1.5], dropout rate not given: 0.1): the dataclass defaults
+    "paper": {"SHARED_AUG": dict(_PC_SHARED), "NUM_RESERVED": 18000,
+              "VIEW_AUG": {"FLIP_X": True, "FLIP_Y": True, "ROT_RANGE": [-float(np.pi), float(np.pi)],
+                           "SCALE_RANGE": [0.5, 1.5], "TRANSLATE_STD": [0.0, 0.0, 0.0], "DROPOUT": 0.1,
+                           "MAX_POINTS": 120000}},
+    # the shift-only view of cfgs/trail_models/second_tiny_kitti.yaml (BENCHMARKS.md); 3 000 reserved = 0.15 · 20 000
+    "translate": {"SHARED_AUG": dict(_PC_SHARED), "NUM_RESERVED": 3000,
+                  "VIEW_AUG": {**_NO_VIEW_CHANGE, "TRANSLATE_STD": [2.0, 2.0, 0.2], "DROPOUT": 0.1,
+                               "MAX_POINTS": 20000}},
+    # between translate and paper: no flips, ±π/4, [0.8, 1.25] (label_efficiency.py's `--views mild` is another one)
+    "mild": {"SHARED_AUG": dict(_PC_SHARED), "NUM_RESERVED": 18000,
+             "VIEW_AUG": {**_NO_VIEW_CHANGE, "ROT_RANGE": [-0.785398, 0.785398], "SCALE_RANGE": [0.8, 1.25],
+                          "DROPOUT": 0.1, "MAX_POINTS": 120000}},
+    # the control for descriptor tests: both views are the base cloud (no per-view change, every point kept)
+    "identical": {"SHARED_AUG": dict(_PC_SHARED), "NUM_RESERVED": 18000,
+                  "VIEW_AUG": {**_NO_VIEW_CHANGE, "DROPOUT": 0.0, "MAX_POINTS": None}},
+}
 
 
 def _check_keys(block: dict, known: set, where: str) -> None:
     unknown = sorted(set(block) - known)
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {unknown}; known: {', '.join(sorted(known))}")
+
+
+def _with_preset(block: dict) -> dict:
+    """The cfg block over its `PRESET` (if any): sub-blocks merge key by key, other keys replace the preset's."""
+    name = block.pop("PRESET", None)
+    if name is None:
+        return block
+    if not isinstance(name, str) or name not in VIEW_PRESETS:
+        raise ConfigError(f"DATA_CONFIG.TRAIL_VIEWS.PRESET: unknown preset {name!r}; known: "
+                          f"{', '.join(sorted(VIEW_PRESETS))}")
+    merged = copy.deepcopy(VIEW_PRESETS[name])
+    for key, value in block.items():
+        merged[key] = {**merged.get(key, {}), **(value or {})} if key in _SUB_BLOCKS else value
+    return merged
 
 
 def _range_pair(value: Any, where: str) -> Tuple[float, float]:
@@ -113,9 +161,11 @@ class TrailViewsConfig:
 
     @classmethod
     def from_cfg(cls, block: Optional[dict]) -> "TrailViewsConfig":
-        """`DATA_CONFIG.TRAIL_VIEWS` -> config; unknown keys and bad values are one-line errors."""
+        """`DATA_CONFIG.TRAIL_VIEWS` -> config (the dataclass defaults, then `PRESET`'s keys, then the cfg's);
+        unknown keys and bad values are one-line errors."""
         block = dict(block or {})
         _check_keys(block, _TOP_KEYS, "DATA_CONFIG.TRAIL_VIEWS")
+        block = _with_preset(block)
         out = cls()
         out.shared = AugConfig.from_cfg(block.get("SHARED_AUG"), "DATA_CONFIG.TRAIL_VIEWS.SHARED_AUG", out.shared)
         out.view = AugConfig.from_cfg(block.get("VIEW_AUG"), "DATA_CONFIG.TRAIL_VIEWS.VIEW_AUG", out.view)

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from pcdet_trail.engine.quickstart import (PRIOR_S, Progress, QuickstartError, Stage, _fmt, _run, ap_table, child_env,
-                                          format_table1, moderate_mean)
+from pcdet_trail.engine.quickstart import (PRIOR_S, Progress, QuickstartError, Stage, _fmt, _run, ap_table,
+                                          campaign_lines, child_env, format_table1, moderate_mean)
 from pcdet_trail.utils.common_utils import CONSOLE_LEVEL_ENV
 
 REPO = Path(__file__).resolve().parents[2]
@@ -117,7 +117,10 @@ def test_quickstart_tiny_end_to_end(tmp_path):
     console = proc.stdout + proc.stderr
     for noise in QUIET_IN_CONSOLE:  # cfg dump, arguments, checkpoint and per-iteration lines: log files only
         assert noise not in console, noise
-    assert len(console.splitlines()) < 80
+    # the console is short: the stages, the report, and the benchmark's v2 figures (which grow with its results);
+    # progress-bar refreshes are not counted (a loaded machine writes more of them)
+    lines = [line for line in console.splitlines() if not re.search(r"\d+/\d+ \[", line)]
+    assert len(lines) < 75 + len(campaign_lines())
     loaded, total = _loaded(out / "finetune_trail")  # the zoo backbone, not the head (nor the step counter)
     assert 0 < loaded < total
     scratch_log = next((out / "finetune_scratch").glob("log_train_*.txt")).read_text()

@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 from easydict import EasyDict
 
-from pcdet_trail.config import cfg_from_yaml_file
+from pcdet_trail.config import cfg_from_list, cfg_from_yaml_file
 from pcdet_trail.datasets import build_dataloader
 from pcdet_trail.datasets.dataset import ROOT_DIR
 from pcdet_trail.datasets.synthetic import kitti_writer, sensor, waymo_writer
 from pcdet_trail.trail import views
+from pcdet_trail.utils import common_utils
 from pcdet_trail.utils.errors import ConfigError
 
 RANGE = np.array([-40.0, -40.0, -3.0, 40.0, 40.0, 1.0])
@@ -131,6 +132,110 @@ def test_bad_cfg_is_a_one_line_error():
     with pytest.raises(ConfigError, match="VIEW_AUG.TRANSLATE_STD: expected \\[std_x, std_y, std_z\\]"):
         views.TrailViewsConfig.from_cfg({"VIEW_AUG": {"TRANSLATE_STD": [1.0, -1.0, 0.0]}})
     assert views.TrailViewsConfig.from_cfg({"VIEW_AUG": {"TRANSLATE_STD": 0.5}}).view.translate_std == (0.5,) * 3
+
+
+# ------------------------------------------------------------------------------------------ presets
+# DATA_CONFIG.TRAIL_VIEWS of cfgs/trail_models/second_tiny_kitti.yaml before it named `PRESET: translate`
+TINY_VIEWS_EXPLICIT = {
+    "SHARED_AUG": {"FLIP_X": True, "FLIP_Y": True, "ROT_RANGE": [-0.3925, 0.3925], "SCALE_RANGE": [0.95, 1.05]},
+    "VIEW_AUG": {"FLIP_X": False, "FLIP_Y": False, "ROT_RANGE": [0.0, 0.0], "SCALE_RANGE": [1.0, 1.0],
+                 "TRANSLATE_STD": [2.0, 2.0, 0.2], "DROPOUT": 0.1, "MAX_POINTS": 20000},
+    "NUM_RESERVED": 3000, "CENTRAL_RATIO": 0.8, "EGO_HALF_SIZE": 3.0,
+    "GROUND": {"ENABLED": True, "DISTANCE_THRESHOLD": 0.2, "MAX_TRIALS": 50, "FIT_POINTS": 5000, "MARK_RATIO": 0.7,
+               "SEED": 0},
+    "NUM_PROPOSALS": 128, "MAX_OVERLAP": 2048,
+}
+PC_SHARED = views.AugConfig(rot_range=(-0.3925, 0.3925), scale_range=(0.95, 1.05))
+
+
+@pytest.mark.parametrize("name", sorted(views.VIEW_PRESETS))
+def test_every_preset_parses_with_proposalcontrasts_shared_augmentation(name):
+    cfg = views.TrailViewsConfig.from_cfg({"PRESET": name})
+    assert cfg.shared == PC_SHARED
+    assert (cfg.num_proposals, cfg.max_overlap, cfg.central_ratio) == (2048, 16384, 0.8)  # not preset keys
+
+
+def test_preset_values():
+    parse = views.TrailViewsConfig.from_cfg
+    pc = parse({"PRESET": "proposalcontrast"})
+    assert pc.view == views.AugConfig(rot_range=(-3.14159265, 3.14159265), scale_range=(0.8, 1.25), dropout=0.0,
+                                      max_points=120000) and pc.num_reserved == 18000
+    assert parse({"PRESET": "paper"}) == parse({}) == parse(None)  # the dataclass defaults: no PRESET as before
+    assert parse({"PRESET": "translate"}).view == views.AugConfig(
+        flip_x=False, flip_y=False, rot_range=(0.0, 0.0), scale_range=(1.0, 1.0), translate_std=(2.0, 2.0, 0.2),
+        dropout=0.1, max_points=20000)
+    assert parse({"PRESET": "translate"}).num_reserved == 3000
+    assert parse({"PRESET": "mild"}).view == views.AugConfig(
+        flip_x=False, flip_y=False, rot_range=(-0.785398, 0.785398), scale_range=(0.8, 1.25), dropout=0.1,
+        max_points=120000)
+    assert parse({"PRESET": "identical"}).view == views.AugConfig(
+        flip_x=False, flip_y=False, rot_range=(0.0, 0.0), scale_range=(1.0, 1.0), dropout=0.0, max_points=None)
+
+
+def test_proposalcontrast_preset_drops_points_only_above_its_cap():
+    """ProposalContrast: a cloud of at most 120 000 points keeps every point, a larger one 18 000 reserved + 102 000."""
+    aug = views.TrailViewsConfig.from_cfg({"PRESET": "proposalcontrast"}).view
+    rng = np.random.default_rng(0)
+    reserved = rng.choice(50000, 18000, replace=False)
+    np.testing.assert_array_equal(views._keep_after_dropout(50000, reserved, aug, rng), np.arange(50000))
+    keep = views._keep_after_dropout(130000, reserved, aug, rng)
+    assert len(keep) == 120000 and np.isin(reserved, keep).all() and len(np.unique(keep)) == 120000
+
+
+def test_cfg_keys_override_the_preset_key_by_key():
+    cfg = views.TrailViewsConfig.from_cfg({"PRESET": "paper", "VIEW_AUG": {"DROPOUT": 0.2},
+                                           "SHARED_AUG": {"FLIP_Y": False}, "NUM_RESERVED": 500})
+    paper = views.TrailViewsConfig.from_cfg({"PRESET": "paper"})
+    assert cfg.view == views.AugConfig(**{**vars(paper.view), "dropout": 0.2})  # rotation, scale, flips kept
+    assert cfg.shared == views.AugConfig(**{**vars(paper.shared), "flip_y": False}) and cfg.num_reserved == 500
+    translate = views.TrailViewsConfig.from_cfg({"PRESET": "translate", "VIEW_AUG": {"MAX_POINTS": None}})
+    assert translate.view.max_points is None and translate.view.translate_std == (2.0, 2.0, 0.2)
+    assert views.TrailViewsConfig.from_cfg({"PRESET": "translate", "VIEW_AUG": None}).view.max_points == 20000
+    assert views.TrailViewsConfig.from_cfg({"PRESET": None}) == views.TrailViewsConfig.from_cfg({})
+
+
+def test_unknown_preset_is_a_one_line_error():
+    with pytest.raises(ConfigError) as err:
+        views.TrailViewsConfig.from_cfg({"PRESET": "strong"})
+    assert str(err.value) == ("DATA_CONFIG.TRAIL_VIEWS.PRESET: unknown preset 'strong'; known: identical, mild, paper, "
+                              "proposalcontrast, translate")
+    with pytest.raises(ConfigError, match="VIEW_AUG: unknown key"):  # the cfg's keys are checked as before
+        views.TrailViewsConfig.from_cfg({"PRESET": "paper", "VIEW_AUG": {"ROTATION": [0, 1]}})
+
+
+def test_identical_preset_gives_two_equal_views():
+    points = _cloud(7)
+    pairs = views.make_paired_views(points, _cfg(PRESET="identical"), RANGE, np.random.default_rng(7))
+    np.testing.assert_array_equal(pairs.point_index[0], pairs.point_index[1])
+    np.testing.assert_array_equal(pairs.points[0], pairs.points[1])
+    np.testing.assert_array_equal(pairs.matrices[0], pairs.matrices[1])
+    np.testing.assert_array_equal(pairs.matrices[0], pairs.shared_matrix)  # each view is the base cloud
+    inside = common_utils.mask_points_by_range(views.apply_transform(points, pairs.shared_matrix), RANGE)
+    np.testing.assert_array_equal(pairs.point_index[0], np.nonzero(inside)[0])  # no point dropped
+    np.testing.assert_array_equal(pairs.centers[0], pairs.centers[1])
+
+
+def test_second_tiny_cfg_views_are_the_translate_preset():
+    """The shipped cfg parses as its explicit values, and so does `PRESET: translate` with only its non-view keys (the
+    cfg itself must write the views out: its _BASE_CONFIG_ second_kitti.yaml does, and those keys win over a preset)."""
+    explicit = views.TrailViewsConfig.from_cfg(TINY_VIEWS_EXPLICIT)
+    shipped = cfg_from_yaml_file(ROOT_DIR / "cfgs" / "trail_models" / "second_tiny_kitti.yaml", EasyDict())
+    assert views.TrailViewsConfig.from_cfg(shipped.DATA_CONFIG.TRAIL_VIEWS) == explicit
+    rest = {k: v for k, v in TINY_VIEWS_EXPLICIT.items() if k not in ("SHARED_AUG", "VIEW_AUG", "NUM_RESERVED")}
+    assert views.TrailViewsConfig.from_cfg({"PRESET": "translate", **rest}) == explicit
+
+
+@pytest.mark.parametrize("cfg_name", ["second_tiny_kitti.yaml", "second_kitti.yaml"])
+def test_set_names_a_preset_in_any_trail_cfg(cfg_name):
+    """`--set DATA_CONFIG.TRAIL_VIEWS.PRESET mild` adds the key to a cfg without one (config.OPTIONAL_KEYS); keys the
+    cfg has (its _BASE_CONFIG_'s included; the shipped cfgs write every view key out) still win over the preset's."""
+    cfg = cfg_from_yaml_file(ROOT_DIR / "cfgs" / "trail_models" / cfg_name, EasyDict())
+    before = views.TrailViewsConfig.from_cfg(cfg.DATA_CONFIG.TRAIL_VIEWS)
+    cfg_from_list(["DATA_CONFIG.TRAIL_VIEWS.PRESET", "mild"], cfg)
+    block = cfg.DATA_CONFIG.TRAIL_VIEWS
+    assert block.PRESET == "mild" and views.TrailViewsConfig.from_cfg(block) == before
+    del block.VIEW_AUG["ROT_RANGE"]  # a key the cfg leaves out comes from the preset
+    assert views.TrailViewsConfig.from_cfg(block).view.rot_range == (-0.785398, 0.785398)
 
 
 # ------------------------------------------------------------------------------------ dataset pipeline
