@@ -82,7 +82,9 @@ MODEL:
             NUM_BEAMS: 64
             RESIZE: [16, 7]        # [NSAMPLE, width]
             CENTER_ROW: mean       # mean | first
-            NSAMPLE: null          # points of the ball the TraIL is computed over (null: the NSAMPLE slots)
+            POINTS: cloud          # the TraIL over every point of the view within RADIUS (| pool | slots)
+            NSAMPLE: 256           # ... the 256 nearest when the ball holds more (docs/cfg_reference.md)
+            ROWS: rank             # how the TraIL rows meet the neighbour tokens (| point | tokens)
         # D_MODEL null = the width of P* (C + RESIZE[1]); ATTN_CHANNELS = Q/K/V width (ProposalContrast's encoder: C/4);
         # NUM_HEADS 1: multi-head off
         MAE: {D_MODEL: null, ATTN_CHANNELS: 128, NUM_LAYERS: 3, NUM_HEADS: 4, FFN_CHANNELS: null, DROPOUT: 0.0, RELATIVE_TO: input}

@@ -62,7 +62,9 @@ MODEL:
             NUM_BEAMS: 64
             RESIZE: [16, 7]
             CENTER_ROW: mean
-            NSAMPLE: null          # points of the ball the TraIL is computed over (null: the NSAMPLE slots)
+            POINTS: cloud          # the TraIL over every point of the view within RADIUS (| pool | slots)
+            NSAMPLE: 256           # ... the 256 nearest when the ball holds more (docs/cfg_reference.md)
+            ROWS: rank             # how the TraIL rows meet the neighbour tokens (| point | tokens)
         MAE: {D_MODEL: 64, NUM_LAYERS: 3, NUM_HEADS: 4, FFN_CHANNELS: 128, DROPOUT: 0.0, RELATIVE_TO: input}
         HEAD: {HIDDEN: 64, EMBED: 32, NUM_PROTOTYPES: 16}
         LOSS: {ALPHA: 1.0, BETA: 0.005, TEMPERATURE: 0.1, EPSILON: 0.03, ITERATIONS: 3,
