@@ -111,6 +111,7 @@ def test_pretraining_steps_lower_the_loss(tiny_batch):
     {"DESCRIPTOR": {"RING_RESTRICTED": True}},  # R-TraIL over the whole ball (POINTS cloud)
     {"DESCRIPTOR": {"ROWS": "point", "NORMALIZE": "proposal_max"}},
     {"DESCRIPTOR": {"ROWS": "tokens", "RESIZE": [24, 7]}},
+    {"DESCRIPTOR": {"ROWS": "tokens"}},  # as many rows as slots: still the rows, not the slots
 ])
 def test_cfg_variants_run(tiny_batch, overrides):
     cfg, dataset, batch = tiny_batch
@@ -122,6 +123,13 @@ def test_cfg_variants_run(tiny_batch, overrides):
     with torch.no_grad():
         ret, tb_dict, _ = model(_copy(batch))
     assert torch.isfinite(ret["loss"])
+    if model.trail_cfg.rows_are_tokens:  # the neighbour features are the centre's, once per TraIL row
+        with torch.no_grad():
+            batch_dict = model.run_backbone(_copy(batch))
+            group = model.group(batch_dict)
+            x_c, x_n = model.backbone_proposal_features(batch_dict, group)
+        assert x_n.shape[2] == model_cfg.TRAIL.DESCRIPTOR.RESIZE[0] and torch.equal(x_n[:, :, -1], x_c)
+        assert bool(model.token_valid(group).all())
     if not model.trail_cfg.use_trail:
         assert isinstance(model.trail_input, torch.nn.Linear) and model.trail_input.in_features == 256  # no TraIL
 

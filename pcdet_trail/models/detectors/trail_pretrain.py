@@ -155,9 +155,14 @@ class TrailPretrainConfig:
                               f"per neighbour; use ROWS rank / point or ENCODER mae")
 
     @property
+    def rows_are_tokens(self) -> bool:
+        """ROWS tokens with the TraIL on: the RESIZE rows are the neighbour tokens, not the NSAMPLE slots."""
+        return self.use_trail and self.rows == "tokens"
+
+    @property
     def tokens(self) -> int:
         """Neighbour tokens per proposal: the RESIZE rows (ROWS tokens) or the NSAMPLE slots."""
-        return self.resize[0] if self.use_trail and self.rows == "tokens" else self.nsample
+        return self.resize[0] if self.rows_are_tokens else self.nsample
 
 
 ENCODERS = ("mae", "proposalcontrast")
@@ -325,7 +330,7 @@ class TrailPretrain(Detector3DTemplate):
         """Backbone features F at the centres (B, N, C) and at their T neighbour tokens (B, N, T, C): the K slots,
         or with ROWS tokens the centre's feature once per TraIL row."""
         batch, num, nsample, _ = group["neighbours"].shape
-        if self.trail_cfg.tokens != nsample:  # ROWS tokens: the rows are the neighbours
+        if self.trail_cfg.rows_are_tokens:  # the rows are the neighbours
             centre = self.sample_features(batch_dict, group["centers"])  # (B, N, C)
             return centre, centre[:, :, None].expand(-1, -1, self.trail_cfg.tokens, -1)
         query = torch.cat([group["centers"][:, :, None], group["neighbours"]], dim=2)  # (B, N, 1 + K, 3)
@@ -335,7 +340,7 @@ class TrailPretrain(Detector3DTemplate):
     def token_valid(self, group: Dict[str, torch.Tensor]) -> torch.Tensor:
         """(B, N, T) bool: which neighbour tokens exist (every resized row with ROWS tokens)."""
         valid = group["valid"]
-        if self.trail_cfg.tokens == valid.shape[2]:
+        if not self.trail_cfg.rows_are_tokens:
             return valid
         return valid.new_ones(valid.shape[:2] + (self.trail_cfg.tokens,))
 
@@ -404,7 +409,7 @@ class TrailPretrain(Detector3DTemplate):
         """What the encoder sees, by input group, each (B, N, ...): backbone 'x_c', 'x_n'; geometry 'valid',
         'rel_pos' (centre - neighbour, None with ROWS tokens) and the TraIL 'rows', 'centre_row'."""
         inputs = {"x_c": backbone[0], "x_n": backbone[1], "valid": self.token_valid(group)}
-        if self.trail_cfg.tokens == group["neighbours"].shape[2]:
+        if not self.trail_cfg.rows_are_tokens:
             inputs["rel_pos"] = group["centers"][:, :, None] - group["neighbours"]  # (B, N, K, 3)
         if trail is not None:
             inputs["rows"], inputs["centre_row"] = trail
