@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import subprocess
 import sys
 import time
@@ -71,15 +70,10 @@ SETTINGS: Dict[str, List[str]] = {
 
 
 def run_logged(cmd: Sequence, log: Path) -> float:
-    log.parent.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONPATH=str(REPO))
-    start = time.time()
-    with open(log, "a") as handle:
-        code = subprocess.run([str(c) for c in cmd], cwd=str(REPO), stdout=handle, stderr=subprocess.STDOUT,
-                              env=env).returncode
-    if code not in (0, 1):  # pretext_health exits 1 for a failed check, which is a result
-        raise SystemExit(f"pretext_screen: error: {' '.join(str(c) for c in cmd[:4])} ... failed ({code}); see {log}")
-    return time.time() - start
+    """One step of the screen at one thread (the campaign's runner: output to `log`, a clear error on failure)."""
+    from benchmarks.campaign.runner import run_logged as campaign_run_logged
+
+    return campaign_run_logged(cmd, log, 1)
 
 
 DATA_ROOT = REPO / "output" / "campaign" / "data"  # shared with the campaign (`--data`)
