@@ -66,6 +66,13 @@ SETTINGS: Dict[str, List[str]] = {
     "mild_rank": [*MILD_VIEWS, "MODEL.TRAIL.DESCRIPTOR.ROWS", "rank"],
     "mild_point": [*MILD_VIEWS, "MODEL.TRAIL.DESCRIPTOR.ROWS", "point"],
     "mild_no_trail": [*MILD_VIEWS, "MODEL.TRAIL.DESCRIPTOR.ENABLED", "False"],
+    # the ball in the un-scaled scene's metres (benchmarks/trail_correspondence.py: raw partner match 6 -> 30 % with
+    # the paper's views, 22 -> 100 % with ProposalContrast's, which drop nothing); POINT_SET shared: 100 % for all
+    "paper_scene": [*PAPER_VIEWS, "MODEL.TRAIL.DESCRIPTOR.BALL_SCALE", "scene"],
+    "mild_scene": [*MILD_VIEWS, "MODEL.TRAIL.DESCRIPTOR.BALL_SCALE", "scene"],
+    "pc_scene": [*PC_VIEWS, "MODEL.TRAIL.DESCRIPTOR.BALL_SCALE", "scene"],
+    "paper_scene_shared": [*PAPER_VIEWS, "MODEL.TRAIL.DESCRIPTOR.BALL_SCALE", "scene",
+                           "MODEL.TRAIL.DESCRIPTOR.POINT_SET", "shared"],
 }
 
 

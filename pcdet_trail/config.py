@@ -38,6 +38,8 @@ OPTIONAL_KEYS = {
     "MODEL.TRAIL.DESCRIPTOR.POINTS": "cloud",  # what the TraIL is computed over (trail_pretrain.py)
     "MODEL.TRAIL.DESCRIPTOR.ROWS": "rank",  # how the TraIL meets the neighbour tokens (trail/rows.py)
     "MODEL.TRAIL.DESCRIPTOR.NSAMPLE": 256,
+    "MODEL.TRAIL.DESCRIPTOR.BALL_SCALE": "view",  # or scene: the TraIL ball in the un-scaled scene's metres
+    "MODEL.TRAIL.DESCRIPTOR.POINT_SET": "view",  # or shared: the TraIL over the points both views hold
     "MODEL.TRAIL.HEALTH.INTERVAL": 50,  # steps between two shortcut measures (trail/health.py)
     "MODEL.TRAIL.HEALTH.WARMUP": 100,
 }

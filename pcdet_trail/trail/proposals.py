@@ -16,7 +16,7 @@ backbone input and in the neighbour sets (as ProposalContrast, `det3d/datasets/p
 """
 from __future__ import annotations
 
-from typing import Optional, Tuple, Union
+from typing import Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -96,26 +96,32 @@ def group_proposals(pool_xyz: torch.Tensor, centers: torch.Tensor, radius: float
     return idx, in_ball & ~duplicate
 
 
-def ball_points(points: torch.Tensor, batch_size: int, centers: torch.Tensor, radius: float,
-                cap: int) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def ball_points(points: torch.Tensor, batch_size: int, centers: torch.Tensor, radius: Union[float, Sequence[float]],
+                cap: int, keep: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The points of each view within `radius` of its centres, the `cap` nearest first.
 
     points (M, 1 + C) with the batch index in column 0, centers (B, N, 3) -> xyz (B, N, cap, 3), valid (B, N, cap)
     bool (d² < r², ascending d² along the last axis) and rows (B, N, cap) long row indices into `points`
-    (invalid slots repeat a valid row or point at the frame's first row).
+    (invalid slots repeat a valid row or point at the frame's first row). `radius`: one for all frames or one per
+    frame (B,); `keep` (M,) bool: only these points may be in a ball.
     """
     if int(cap) < 1:
         raise ValueError(f"ball_points: expected a positive cap, got {cap}")
+    radii = [float(r) for r in radius] if isinstance(radius, (list, tuple, torch.Tensor, np.ndarray)) \
+        else [float(radius)] * batch_size
+    if len(radii) != batch_size or min(radii) <= 0:
+        raise ValueError(f"ball_points: expected one positive radius or {batch_size}, got {radius}")
     batch_idx = points[:, 0].long()
     xyz_out, valid_out, rows_out = [], [], []
     for b in range(batch_size):  # loop over frames only
-        frame_rows = torch.nonzero(batch_idx == b, as_tuple=False)[:, 0]  # (M_b,)
+        in_frame = batch_idx == b if keep is None else (batch_idx == b) & keep
+        frame_rows = torch.nonzero(in_frame, as_tuple=False)[:, 0]  # (M_b,)
         if frame_rows.numel() == 0:
             raise ValueError(f"ball_points: frame {b} of the batch has no points")
         frame_xyz = points[frame_rows, 1:4].float().contiguous()  # (M_b, 3)
         d2, idx = neighbors.knn(frame_xyz, centers[b].float().contiguous(), int(cap))  # (N, cap) each
         xyz_out.append(frame_xyz[idx])  # (N, cap, 3)
-        valid_out.append(d2 < float(radius) * float(radius))
+        valid_out.append(d2 < radii[b] * radii[b])
         rows_out.append(frame_rows[idx])
     return torch.stack(xyz_out), torch.stack(valid_out), torch.stack(rows_out)
 
@@ -161,3 +167,26 @@ def neighbour_pool(points: torch.Tensor, batch_size: int, pool_size: int, center
         pools.append(xyz)
         rows.append(row)
     return torch.stack(pools), torch.stack(rows)
+
+
+def view_scales(lidar_aug_matrix: torch.Tensor) -> torch.Tensor:
+    """(B, 4, 4) view = M_b @ original -> (B,) the uniform scale s_b of each view, |det M_b[:3, :3]|^(1/3)
+    (flips and rotations have |det| 1)."""
+    if lidar_aug_matrix.ndim != 3 or tuple(lidar_aug_matrix.shape[1:]) != (4, 4):
+        raise ValueError(f"view_scales: expected lidar_aug_matrix of shape (B, 4, 4), got "
+                         f"{tuple(lidar_aug_matrix.shape)}")
+    det = torch.linalg.det(lidar_aug_matrix[:, :3, :3].double()).abs()
+    return det.pow(1.0 / 3.0).float()
+
+
+def points_in_both_views(point_index: torch.Tensor, batch_idx: torch.Tensor, batch_size: int) -> torch.Tensor:
+    """point_index (M,) each point's index in the scene's original cloud, batch_idx (M,), b = 2·scene + view ->
+    (M,) bool: the point is in the other view of its scene too (it survived both views' dropout and range)."""
+    if batch_size % 2:
+        raise ValueError(f"points_in_both_views: expected 2 views per scene (an even batch), got {batch_size}")
+    both = torch.zeros_like(batch_idx, dtype=torch.bool)
+    for b in range(batch_size):
+        mine = batch_idx == b
+        other = point_index[batch_idx == (b ^ 1)]
+        both[mine] = torch.isin(point_index[mine], other)
+    return both

@@ -284,3 +284,80 @@ def test_point_backbone_variant_runs(kitti_root):
     ret["loss"].backward()
     assert torch.isfinite(ret["loss"]) and tb_dict["trail_valid_neighbours"] > 1.0
     assert model.backbone_3d.SA_modules[0].mlps[0][0].weight.grad is not None
+
+
+def _paper_views_batch(cfg: EasyDict, root) -> dict:
+    """One scene's two views under the paper's per-view augmentation (flips, any yaw, scale 0.5-1.5, dropout)."""
+    data_cfg = copy.deepcopy(cfg.DATA_CONFIG)
+    data_cfg.TRAIL_VIEWS.VIEW_AUG = EasyDict({"FLIP_X": True, "FLIP_Y": True, "ROT_RANGE": [-3.14159265, 3.14159265],
+                                              "SCALE_RANGE": [0.5, 1.5], "TRANSLATE_STD": [0.0, 0.0, 0.0],
+                                              "DROPOUT": 0.1, "MAX_POINTS": None})
+    np.random.seed(3)
+    _, loader = make_dataset(data_cfg, root, cfg.CLASS_NAMES, training=True)
+    return next(iter(loader))
+
+
+def _raw_partner_match(rows: torch.Tensor) -> float:
+    nearest = torch.cdist(rows[0].flatten(1).double(), rows[1].flatten(1).double()).argmin(dim=1)
+    return float((nearest == torch.arange(rows.shape[1])).double().mean() * 100)
+
+
+def test_scene_ball_over_shared_points_gives_both_views_the_same_trail(kitti_root):
+    """BALL_SCALE scene (RADIUS · s_b in view b, distances / s_b) + POINT_SET shared (the points both views hold):
+    under the paper's views the two views' TraIL of a proposal are the same matrix, so each finds its partner; in
+    each view's own metres and points (ProposalContrast's ball query) most do not."""
+    from pcdet_trail.trail import proposals
+
+    cfg = load_cfg(TINY)
+    batch = _paper_views_batch(cfg, kitti_root)
+    dataset = make_dataset(cfg.DATA_CONFIG, kitti_root, cfg.CLASS_NAMES, training=True)[0]
+    scales = proposals.view_scales(torch.as_tensor(batch["lidar_aug_matrix"]))
+    assert scales.shape == (2,) and bool(((scales >= 0.5 - 1e-6) & (scales <= 1.5 + 1e-6)).all())
+    matches = {}
+    for ball_scale, point_set in (("view", "view"), ("scene", "shared")):
+        model_cfg = copy.deepcopy(cfg.MODEL)
+        model_cfg.TRAIL.DESCRIPTOR.update({"BALL_SCALE": ball_scale, "POINT_SET": point_set})
+        model = build_network(model_cfg, len(cfg.CLASS_NAMES), dataset)
+        with torch.no_grad():
+            batch_dict = _copy(batch)
+            group = model.group(batch_dict)
+            rows, _ = model.trail_rows(group)
+        matches[ball_scale] = _raw_partner_match(rows)
+        if ball_scale == "scene":  # the ball is RADIUS in scene metres: every valid point within it, once un-scaled
+            d = (group["trail_points"] - group["centers"][:, :, None] / scales[:, None, None, None]).norm(dim=-1)
+            assert bool((d[group["trail_valid"]] < model.trail_cfg.radius + 1e-5).all())
+            per_view = group["trail_valid"].sum(-1)  # (2, N): the same count in both views
+            assert torch.equal(per_view[0], per_view[1])
+    assert matches["scene"] >= 99.0 and matches["view"] < 50.0, matches
+
+
+def test_points_in_both_views_and_view_scales():
+    from pcdet_trail.trail import proposals
+
+    index = torch.tensor([4, 7, 9, 7, 4, 2, 5, 5])  # scene 0: views 0 / 1; scene 1: views 2 / 3
+    batch_idx = torch.tensor([0, 0, 0, 1, 1, 2, 2, 3])
+    assert proposals.points_in_both_views(index, batch_idx, 4).tolist() == [True, True, False, True, True,
+                                                                            False, True, True]
+    with pytest.raises(ValueError, match="even batch"):
+        proposals.points_in_both_views(index, batch_idx, 3)
+    matrix = torch.eye(4).repeat(2, 1, 1)
+    yaw = torch.tensor(2.1)
+    matrix[1, :2, :2] = torch.tensor([[torch.cos(yaw), -torch.sin(yaw)], [torch.sin(yaw), torch.cos(yaw)]]) * 1.3
+    matrix[1, 2, 2] = -1.3  # a flip
+    assert torch.allclose(proposals.view_scales(matrix), torch.tensor([1.0, 1.3]))
+    with pytest.raises(ValueError, match="expected lidar_aug_matrix of shape"):
+        proposals.view_scales(torch.eye(4))
+
+
+def test_ball_scale_and_point_set_errors(tiny_batch):
+    cfg, dataset, _ = tiny_batch
+    for key, value, message in (("BALL_SCALE", "metric", "BALL_SCALE: expected one of"),
+                                ("POINT_SET", "both", "POINT_SET: expected one of")):
+        model_cfg = copy.deepcopy(cfg.MODEL)
+        model_cfg.TRAIL.DESCRIPTOR[key] = value
+        with pytest.raises(ConfigError, match=message):
+            build_network(model_cfg, 3, dataset)
+    model_cfg = copy.deepcopy(cfg.MODEL)
+    model_cfg.TRAIL.DESCRIPTOR.update({"BALL_SCALE": "scene", "POINTS": "slots"})
+    with pytest.raises(ConfigError, match="BALL_SCALE scene needs POINTS cloud"):
+        build_network(model_cfg, 3, dataset)

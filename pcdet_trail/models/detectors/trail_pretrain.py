@@ -68,7 +68,7 @@ from .detector3d_template import Detector3DTemplate
 _BLOCK_KEYS = {
     "": {"NSAMPLE", "RADIUS", "NEIGHBOUR_POOL", "ENCODER", "DESCRIPTOR", "MAE", "HEAD", "LOSS", "HEALTH"},
     "DESCRIPTOR": {"ENABLED", "K", "LEXSORT", "NORMALIZE", "RING_RESTRICTED", "NUM_BEAMS", "RESIZE", "CENTER_ROW",
-                   "NSAMPLE", "POINTS", "ROWS"},
+                   "NSAMPLE", "POINTS", "ROWS", "BALL_SCALE", "POINT_SET"},
     "HEALTH": {"INTERVAL", "WARMUP"},
     "MAE": {"D_MODEL", "ATTN_CHANNELS", "NUM_LAYERS", "NUM_HEADS", "FFN_CHANNELS", "DROPOUT", "RELATIVE_TO"},
     "HEAD": {"HIDDEN", "EMBED", "NUM_PROTOTYPES"},
@@ -102,6 +102,8 @@ class TrailPretrainConfig:
     desc_points: str = "cloud"  # what the TraIL is computed over: cloud | pool | slots
     desc_nsample: int = 256  # the cap of desc_points cloud / pool
     rows: str = "rank"  # how the TraIL meets the neighbour tokens (trail/rows.py)
+    ball_scale: str = "view"  # the TraIL's ball in each view's metres (view) or the scene's (scene): BALL_SCALES
+    point_set: str = "view"  # the TraIL over each view's points (view) or the points both views hold (shared)
     health_interval: int = 50
     health_warmup: int = 100
     mae: Dict[str, Any] = field(default_factory=dict)
@@ -122,6 +124,7 @@ class TrailPretrainConfig:
                   center_row=str(desc.get("CENTER_ROW", "mean")),
                   desc_points=str(desc.get("POINTS", "cloud")),
                   desc_nsample=int(desc.get("NSAMPLE") or 256), rows=str(desc.get("ROWS", "rank")),
+                  ball_scale=str(desc.get("BALL_SCALE", "view")), point_set=str(desc.get("POINT_SET", "view")),
                   health_interval=int(_block(top.get("HEALTH"), "HEALTH").get("INTERVAL", 50)),
                   health_warmup=int(_block(top.get("HEALTH"), "HEALTH").get("WARMUP", 100)),
                   mae=_block(top.get("MAE"), "MAE"), head=_block(top.get("HEAD"), "HEAD"),
@@ -141,6 +144,13 @@ class TrailPretrainConfig:
             raise ConfigError(f"{where}.POINTS: expected one of {list(DESCRIPTOR_POINTS)}, got {self.desc_points!r}")
         if self.rows not in ROWS_MODES:
             raise ConfigError(f"{where}.ROWS: expected one of {list(ROWS_MODES)}, got {self.rows!r}")
+        for key, value, modes in (("BALL_SCALE", self.ball_scale, BALL_SCALES), ("POINT_SET", self.point_set,
+                                                                                 POINT_SETS)):
+            if value not in modes:
+                raise ConfigError(f"{where}.{key}: expected one of {list(modes)}, got {value!r}")
+            if value != modes[0] and self.desc_points != "cloud":
+                raise ConfigError(f"{where}.{key} {value} needs POINTS cloud (the ball over the view's points), got "
+                                  f"POINTS {self.desc_points}")
         if len(self.resize) != 2 or (self.rows == "rank" and self.resize[0] != self.nsample):
             raise ConfigError(f"{where}.RESIZE: expected [rows, width] with rows = NSAMPLE={self.nsample} for ROWS "
                               f"rank (one TraIL row per neighbour slot), got {list(self.resize)}")
@@ -180,6 +190,13 @@ def _kept_state(module: nn.Module):
             for name, t in module.state_dict().items():
                 t.copy_(saved[name])
 DESCRIPTOR_POINTS = ("cloud", "pool", "slots")
+# DESCRIPTOR.BALL_SCALE: `view` takes RADIUS in each view's own (scaled) metres, as ProposalContrast's ball query;
+# `scene` takes RADIUS · s_b and divides the ball by s_b (s_b: the view's scale, from `lidar_aug_matrix`), so the two
+# views' TraIL are the PDD of the same physical ball and a per-view scale no longer changes it
+BALL_SCALES = ("view", "scene")
+# DESCRIPTOR.POINT_SET: `view` = every point of the view; `shared` = the points both views of the scene hold (the
+# views' independent dropout and range crop otherwise remove different points from the same ball)
+POINT_SETS = ("view", "shared")
 
 
 class TrailPretrain(Detector3DTemplate):
@@ -272,9 +289,14 @@ class TrailPretrain(Detector3DTemplate):
         (benchmarks/pretext_shortcut.py); `cloud` takes the nearest points of the whole view instead."""
         cfg, centers = self.trail_cfg, group["centers"]
         if cfg.desc_points == "cloud":
-            xyz, valid, rows = proposals.ball_points(batch_dict["points"], centers.shape[0], centers, cfg.radius,
-                                                     cfg.desc_nsample)
-            out = {"trail_points": xyz, "trail_valid": valid}
+            scales = self.ball_scales(batch_dict, centers.shape[0])  # (B,)
+            keep = None
+            if cfg.point_set == "shared":
+                keep = proposals.points_in_both_views(self._point_index(batch_dict), batch_dict["points"][:, 0].long(),
+                                                      centers.shape[0])
+            xyz, valid, rows = proposals.ball_points(batch_dict["points"], centers.shape[0], centers,
+                                                     cfg.radius * scales, cfg.desc_nsample, keep=keep)
+            out = {"trail_points": xyz / scales[:, None, None, None], "trail_valid": valid, "trail_scales": scales}
             if cfg.ring_restricted:  # rings over each view's own points
                 rings = torch.zeros(batch_dict["points"].shape[0], dtype=torch.long, device=xyz.device)
                 for b in range(centers.shape[0]):
@@ -290,6 +312,23 @@ class TrailPretrain(Detector3DTemplate):
             rings = torch.stack([ring_index(frame, num_beams=cfg.num_beams) for frame in pool])  # (B, P)
             out["trail_rings"] = torch.gather(rings, 1, idx.reshape(idx.shape[0], -1)).reshape(idx.shape)
         return out
+
+    def ball_scales(self, batch_dict: dict, batch_size: int) -> torch.Tensor:
+        """(B,) what a view's metres are divided by for the TraIL: 1, or with BALL_SCALE scene the view's scale."""
+        if self.trail_cfg.ball_scale == "view":
+            return torch.ones(batch_size, device=batch_dict["points"].device)
+        if "lidar_aug_matrix" not in batch_dict:
+            raise ValueError("TrailPretrain: MODEL.TRAIL.DESCRIPTOR.BALL_SCALE scene needs batch_dict "
+                             "'lidar_aug_matrix' (the paired views set it, DATA_CONFIG.TRAIL_VIEWS)")
+        matrix = torch.as_tensor(batch_dict["lidar_aug_matrix"], device=batch_dict["points"].device)
+        return proposals.view_scales(matrix.reshape(batch_size, 4, 4))
+
+    @staticmethod
+    def _point_index(batch_dict: dict) -> torch.Tensor:
+        if "trail_point_index" not in batch_dict:
+            raise ValueError("TrailPretrain: MODEL.TRAIL.DESCRIPTOR.POINT_SET shared needs batch_dict "
+                             "'trail_point_index' (the paired views set it, DATA_CONFIG.TRAIL_VIEWS)")
+        return torch.as_tensor(batch_dict["trail_point_index"], device=batch_dict["points"].device).long()
 
     def sample_features(self, batch_dict: dict, xyz: torch.Tensor) -> torch.Tensor:
         """Backbone features at xyz (B, Q, 3) -> (B, Q, C)."""
@@ -316,7 +355,8 @@ class TrailPretrain(Detector3DTemplate):
             trail = trail.reshape(batch, num, cfg.resize[0], cfg.resize[1])
             centre = trail.mean(dim=2) if cfg.center_row == "mean" else trail[:, :, 0]
             if cfg.rows == "point":  # each neighbour slot's own row within the ball
-                own = point_rows(group["neighbours"].reshape(batch * num, nsample, 3),
+                slots = group["neighbours"] / group.get("trail_scales", torch.ones(batch))[:, None, None, None]
+                own = point_rows(slots.reshape(batch * num, nsample, 3),
                                  points.reshape(batch * num, sample, 3), valid.reshape(batch * num, sample), cfg.k)
                 trail = own.reshape(batch, num, nsample, cfg.k) * group["valid"][..., None]
                 if cfg.normalize == "radius":
