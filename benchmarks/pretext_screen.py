@@ -73,6 +73,13 @@ SETTINGS: Dict[str, List[str]] = {
     "pc_scene": [*PC_VIEWS, "MODEL.TRAIL.DESCRIPTOR.BALL_SCALE", "scene"],
     "paper_scene_shared": [*PAPER_VIEWS, "MODEL.TRAIL.DESCRIPTOR.BALL_SCALE", "scene",
                            "MODEL.TRAIL.DESCRIPTOR.POINT_SET", "shared"],
+    # the raw rows are ignored even when they identify every proposal (paper_scene_shared): standardised / embedded
+    "paper_scene_bn": [*PAPER_VIEWS, "MODEL.TRAIL.DESCRIPTOR.BALL_SCALE", "scene", "MODEL.TRAIL.DESCRIPTOR.EMBED", "bn"],
+    "paper_scene_mlp": [*PAPER_VIEWS, "MODEL.TRAIL.DESCRIPTOR.BALL_SCALE", "scene", "MODEL.TRAIL.DESCRIPTOR.EMBED",
+                        "mlp"],
+    "paper_scene_shared_bn": [*PAPER_VIEWS, "MODEL.TRAIL.DESCRIPTOR.BALL_SCALE", "scene",
+                              "MODEL.TRAIL.DESCRIPTOR.POINT_SET", "shared", "MODEL.TRAIL.DESCRIPTOR.EMBED", "bn"],
+    "pc_scene_bn": [*PC_VIEWS, "MODEL.TRAIL.DESCRIPTOR.BALL_SCALE", "scene", "MODEL.TRAIL.DESCRIPTOR.EMBED", "bn"],
 }
 
 

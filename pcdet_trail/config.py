@@ -40,6 +40,8 @@ OPTIONAL_KEYS = {
     "MODEL.TRAIL.DESCRIPTOR.NSAMPLE": 256,
     "MODEL.TRAIL.DESCRIPTOR.BALL_SCALE": "view",  # or scene: the TraIL ball in the un-scaled scene's metres
     "MODEL.TRAIL.DESCRIPTOR.POINT_SET": "view",  # or shared: the TraIL over the points both views hold
+    "MODEL.TRAIL.DESCRIPTOR.EMBED": "none",  # or bn / mlp: how the TraIL enters P* (trail/embed.py)
+    "MODEL.TRAIL.DESCRIPTOR.EMBED_CHANNELS": 32,
     "MODEL.TRAIL.HEALTH.INTERVAL": 50,  # steps between two shortcut measures (trail/health.py)
     "MODEL.TRAIL.HEALTH.WARMUP": 100,
 }

@@ -112,6 +112,8 @@ def test_pretraining_steps_lower_the_loss(tiny_batch):
     {"DESCRIPTOR": {"ROWS": "point", "NORMALIZE": "proposal_max"}},
     {"DESCRIPTOR": {"ROWS": "tokens", "RESIZE": [24, 7]}},
     {"DESCRIPTOR": {"ROWS": "tokens"}},  # as many rows as slots: still the rows, not the slots
+    {"DESCRIPTOR": {"EMBED": "bn"}},
+    {"DESCRIPTOR": {"EMBED": "mlp", "EMBED_CHANNELS": 24, "ROWS": "point"}},
 ])
 def test_cfg_variants_run(tiny_batch, overrides):
     cfg, dataset, batch = tiny_batch
@@ -132,6 +134,9 @@ def test_cfg_variants_run(tiny_batch, overrides):
         assert bool(model.token_valid(group).all())
     if not model.trail_cfg.use_trail:
         assert isinstance(model.trail_input, torch.nn.Linear) and model.trail_input.in_features == 256  # no TraIL
+    if model.trail_cfg.embed != "none":  # P* = F (256) ⊕ the embedded TraIL (W_t for bn, EMBED_CHANNELS for mlp)
+        width = 24 if model.trail_cfg.embed == "mlp" else 7
+        assert model.trail_input.in_features == 256 + width
 
 
 def test_proposalcontrast_encoder_variant_trains_and_uses_positions(tiny_batch):
@@ -237,14 +242,17 @@ def test_default_trail_is_computed_over_the_nearest_points_of_the_whole_view(tin
     assert torch.equal(valid[0].sum(-1), inside.clamp_max(48))
 
 
-def test_shortcut_measure_is_logged_and_does_not_change_training(tiny_batch):
+@pytest.mark.parametrize("embed", ["none", "mlp"])
+def test_shortcut_measure_is_logged_and_does_not_change_training(tiny_batch, embed):
     """HEALTH.INTERVAL: every N steps the IPD accuracy with view 2's geometry / features permuted is logged; the
-    extra passes leave the step itself as it was (same loss, same weights after the step)."""
+    extra passes leave the step itself as it was (same loss, same weights and BatchNorm statistics after the step,
+    also those of a TraIL embedding)."""
     cfg, dataset, batch = tiny_batch
     states, logs = [], []
     for interval in (0, 1):
         model_cfg = copy.deepcopy(cfg.MODEL)
         model_cfg.TRAIL.HEALTH = EasyDict({"INTERVAL": interval, "WARMUP": 1})
+        model_cfg.TRAIL.DESCRIPTOR.EMBED = embed
         torch.manual_seed(0)
         model = build_network(model_cfg, len(cfg.CLASS_NAMES), dataset)
         model.train()
@@ -351,7 +359,8 @@ def test_points_in_both_views_and_view_scales():
 
 def test_ball_scale_and_point_set_errors(tiny_batch):
     cfg, dataset, _ = tiny_batch
-    for key, value, message in (("BALL_SCALE", "metric", "BALL_SCALE: expected one of"),
+    for key, value, message in (("EMBED", "linear", "EMBED: expected one of"),
+                                ("BALL_SCALE", "metric", "BALL_SCALE: expected one of"),
                                 ("POINT_SET", "both", "POINT_SET: expected one of")):
         model_cfg = copy.deepcopy(cfg.MODEL)
         model_cfg.TRAIL.DESCRIPTOR[key] = value

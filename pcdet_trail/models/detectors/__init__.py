@@ -1,6 +1,7 @@
 """Detector registry (OpenPCDet's `__all__` dict of `MODEL.NAME` -> class) and `build_detector`."""
 from pcdet_trail.models.detectors.centerpoint import CenterPoint
 from pcdet_trail.models.detectors.detector3d_template import Detector3DTemplate
+from pcdet_trail.models.detectors.occupancy_mae import OccupancyMAEPretrain
 from pcdet_trail.models.detectors.PartA2_net import PartA2Net
 from pcdet_trail.models.detectors.pointrcnn import PointRCNN
 from pcdet_trail.models.detectors.pv_rcnn import PVRCNN
@@ -18,6 +19,7 @@ __all__ = {
     "PVRCNN": PVRCNN,
     "PartA2Net": PartA2Net,
     "TrailPretrain": TrailPretrain,
+    "OccupancyMAEPretrain": OccupancyMAEPretrain,
     "VoxelRCNN": VoxelRCNN,
 }
 

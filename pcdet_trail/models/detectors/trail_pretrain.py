@@ -52,8 +52,8 @@ import torch
 import torch.nn as nn
 
 from pcdet_trail.trail import proposals, transfer  # noqa: F401  (transfer registers the checkpoint rule)
-from pcdet_trail.trail.bev_sampling import bev_bilinear_sample, bev_stride, point_feature_interpolate
 from pcdet_trail.trail.descriptor import ring_index, trail_descriptor
+from pcdet_trail.trail.embed import EMBED_MODES, TrailEmbed
 from pcdet_trail.trail.heads import DSHead
 from pcdet_trail.trail.health import (CollapseMonitor, ShortcutMonitor, health_scalars, shortcut_accuracies,
                                       view2_permutations)
@@ -63,12 +63,12 @@ from pcdet_trail.trail.pc_encoder import ProposalContrastEncoder
 from pcdet_trail.trail.rows import ROWS_MODES, point_rows
 from pcdet_trail.utils.errors import ConfigError
 
-from .detector3d_template import Detector3DTemplate
+from .pretrain_template import PretrainTemplate
 
 _BLOCK_KEYS = {
     "": {"NSAMPLE", "RADIUS", "NEIGHBOUR_POOL", "ENCODER", "DESCRIPTOR", "MAE", "HEAD", "LOSS", "HEALTH"},
     "DESCRIPTOR": {"ENABLED", "K", "LEXSORT", "NORMALIZE", "RING_RESTRICTED", "NUM_BEAMS", "RESIZE", "CENTER_ROW",
-                   "NSAMPLE", "POINTS", "ROWS", "BALL_SCALE", "POINT_SET"},
+                   "NSAMPLE", "POINTS", "ROWS", "BALL_SCALE", "POINT_SET", "EMBED", "EMBED_CHANNELS"},
     "HEALTH": {"INTERVAL", "WARMUP"},
     "MAE": {"D_MODEL", "ATTN_CHANNELS", "NUM_LAYERS", "NUM_HEADS", "FFN_CHANNELS", "DROPOUT", "RELATIVE_TO"},
     "HEAD": {"HIDDEN", "EMBED", "NUM_PROTOTYPES"},
@@ -104,6 +104,8 @@ class TrailPretrainConfig:
     rows: str = "rank"  # how the TraIL meets the neighbour tokens (trail/rows.py)
     ball_scale: str = "view"  # the TraIL's ball in each view's metres (view) or the scene's (scene): BALL_SCALES
     point_set: str = "view"  # the TraIL over each view's points (view) or the points both views hold (shared)
+    embed: str = "none"  # how the TraIL enters P*: as it is | bn (standardised) | mlp (trail/embed.py)
+    embed_channels: int = 32
     health_interval: int = 50
     health_warmup: int = 100
     mae: Dict[str, Any] = field(default_factory=dict)
@@ -125,6 +127,7 @@ class TrailPretrainConfig:
                   desc_points=str(desc.get("POINTS", "cloud")),
                   desc_nsample=int(desc.get("NSAMPLE") or 256), rows=str(desc.get("ROWS", "rank")),
                   ball_scale=str(desc.get("BALL_SCALE", "view")), point_set=str(desc.get("POINT_SET", "view")),
+                  embed=str(desc.get("EMBED", "none")), embed_channels=int(desc.get("EMBED_CHANNELS") or 32),
                   health_interval=int(_block(top.get("HEALTH"), "HEALTH").get("INTERVAL", 50)),
                   health_warmup=int(_block(top.get("HEALTH"), "HEALTH").get("WARMUP", 100)),
                   mae=_block(top.get("MAE"), "MAE"), head=_block(top.get("HEAD"), "HEAD"),
@@ -144,6 +147,8 @@ class TrailPretrainConfig:
             raise ConfigError(f"{where}.POINTS: expected one of {list(DESCRIPTOR_POINTS)}, got {self.desc_points!r}")
         if self.rows not in ROWS_MODES:
             raise ConfigError(f"{where}.ROWS: expected one of {list(ROWS_MODES)}, got {self.rows!r}")
+        if self.embed not in EMBED_MODES:
+            raise ConfigError(f"{where}.EMBED: expected one of {list(EMBED_MODES)}, got {self.embed!r}")
         for key, value, modes in (("BALL_SCALE", self.ball_scale, BALL_SCALES), ("POINT_SET", self.point_set,
                                                                                  POINT_SETS)):
             if value not in modes:
@@ -199,39 +204,20 @@ BALL_SCALES = ("view", "scene")
 POINT_SETS = ("view", "shared")
 
 
-class TrailPretrain(Detector3DTemplate):
+class TrailPretrain(PretrainTemplate):
     """Backbone + TraIL proposals + MAE + D&S losses; training returns ({'loss'}, tb_dict, disp_dict)."""
-
-    has_predictions = False
 
     def __init__(self, model_cfg, num_class: int, dataset):
         super().__init__(model_cfg=model_cfg, num_class=num_class, dataset=dataset)
-        for key in ("DENSE_HEAD", "POINT_HEAD", "ROI_HEAD", "PFE"):
-            if model_cfg.get(key, None) is not None:
-                raise ConfigError(f"MODEL.{key}: TrailPretrain builds only the backbone chain (VFE, BACKBONE_3D, "
-                                  f"MAP_TO_BEV, BACKBONE_2D); remove {key} from the pre-training cfg")
-        self.module_topology = ["vfe", "backbone_3d", "map_to_bev_module", "backbone_2d"]
-        self.module_list = self.build_networks()
         self.trail_cfg = TrailPretrainConfig.from_cfg(model_cfg.get("TRAIL", None))
-        self.uses_bev = self.backbone_2d is not None or self.map_to_bev_module is not None
-        channels = self._backbone_channels()
-        self._build_trail_modules(channels)
+        self._build_trail_modules(self.backbone_channels())
         self.collapse_monitor = CollapseMonitor()  # warns when the embedding collapses (trail/health.py)
         self.shortcut_monitor = ShortcutMonitor(self.trail_cfg.health_interval, self.trail_cfg.health_warmup)
 
-    def _backbone_channels(self) -> int:
-        """C of `spatial_features_2d` (OpenPCDet's `num_bev_features`) or of `point_features`."""
-        if self.backbone_2d is not None:
-            return int(self.backbone_2d.num_bev_features)
-        if self.map_to_bev_module is not None:
-            return int(self.map_to_bev_module.num_bev_features)
-        if self.backbone_3d is None:
-            raise ConfigError("MODEL.BACKBONE_3D: TrailPretrain needs a backbone (voxel chain or PointNet2MSG)")
-        return int(self.backbone_3d.num_point_features)
-
     def _build_trail_modules(self, channels: int) -> None:
         cfg = self.trail_cfg
-        in_channels = channels + (cfg.resize[1] if cfg.use_trail else 0)
+        self.trail_embed = TrailEmbed(cfg.embed, cfg.resize[1], cfg.embed_channels)
+        in_channels = channels + (self.trail_embed.out_channels if cfg.use_trail else 0)
         d_model = int(cfg.mae.get("D_MODEL") or in_channels)  # default: P* enters the MAE as it is
         self.trail_input = nn.Identity() if in_channels == d_model else nn.Linear(in_channels, d_model)
         self._build_encoder(d_model)
@@ -258,11 +244,6 @@ class TrailPretrain(Detector3DTemplate):
                                   attn_channels=mae.get("ATTN_CHANNELS", None))
 
     # ------------------------------------------------------------------------------------------ stages
-    def run_backbone(self, batch_dict: dict) -> dict:
-        for cur_module in self.module_list:
-            batch_dict = cur_module(batch_dict)
-        return batch_dict
-
     def group(self, batch_dict: dict) -> Dict[str, torch.Tensor]:
         """Neighbour pool + ball query: {'centers' (B, N, 3), 'pool_xyz' (B, P, 3), 'idx', 'valid' (B, N, K),
         'neighbours' (B, N, K, 3)}."""
@@ -330,15 +311,6 @@ class TrailPretrain(Detector3DTemplate):
                              "'trail_point_index' (the paired views set it, DATA_CONFIG.TRAIL_VIEWS)")
         return torch.as_tensor(batch_dict["trail_point_index"], device=batch_dict["points"].device).long()
 
-    def sample_features(self, batch_dict: dict, xyz: torch.Tensor) -> torch.Tensor:
-        """Backbone features at xyz (B, Q, 3) -> (B, Q, C)."""
-        if self.uses_bev:
-            key = "spatial_features_2d" if "spatial_features_2d" in batch_dict else "spatial_features"
-            features = batch_dict[key]  # (B, C, H, W)
-            stride = bev_stride(self.dataset.grid_size[0], features.shape[-1])
-            return bev_bilinear_sample(features, xyz, self.dataset.point_cloud_range, self.dataset.voxel_size, stride)
-        return point_feature_interpolate(batch_dict["point_coords"], batch_dict["point_features"], xyz)
-
     def trail_rows(self, group: Dict[str, torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
         """TraIL of each ball (computed over `trail_ball`'s points, resized to RESIZE): the rows that meet the
         neighbour tokens (B, N, T, W_t) (DESCRIPTOR.ROWS, trail/rows.py) and the centre row (B, N, W_t)."""
@@ -393,8 +365,8 @@ class TrailPretrain(Detector3DTemplate):
         batch, num, tokens = x_n.shape[:3]
         if trail is not None:
             rows, centre = trail
-            x_c = torch.cat([x_c, centre.to(x_c.dtype)], dim=-1)
-            x_n = torch.cat([x_n, rows.to(x_n.dtype)], dim=-1)
+            x_c = torch.cat([x_c, self.trail_embed(centre.to(x_c.dtype))], dim=-1)
+            x_n = torch.cat([x_n, self.trail_embed(rows.to(x_n.dtype))], dim=-1)
         x_c, x_n = self.trail_input(x_c), self.trail_input(x_n)
         return x_c.reshape(batch * num, -1), x_n.reshape(batch * num, tokens, -1)
 
@@ -476,7 +448,7 @@ class TrailPretrain(Detector3DTemplate):
         features = {"x_c": inputs["x_c"], "x_n": inputs["x_n"]}
 
         def accuracy(permuted: Dict[str, torch.Tensor]) -> float:
-            with _kept_state(self.trail_head):
+            with _kept_state(self.trail_head), _kept_state(self.trail_embed):
                 z, s = self.embed_inputs(batch_dict, group, permuted)
                 return self.compute_loss(z, s)[1]["ipd_acc"]
 
