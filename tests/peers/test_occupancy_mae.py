@@ -2,8 +2,6 @@
 shares per bucket without repeats, the masked voxels leave the encoder's input and are among the predicted
 targets, the loss is lowest for the true occupancy, and a few steps train a backbone that loads into SECOND."""
 import copy
-import logging
-import shutil
 
 import numpy as np
 import pytest
@@ -11,31 +9,13 @@ import torch
 from easydict import EasyDict
 
 from pcdet_trail.config import cfg_from_yaml_file
-from pcdet_trail.datasets import build_dataloader
 from pcdet_trail.datasets.dataset import ROOT_DIR
-from pcdet_trail.datasets.synthetic import kitti_writer, sensor
 from pcdet_trail.models import build_network, load_data_to_device
 from pcdet_trail.peers import occupancy_mae as occ
 from pcdet_trail.utils.errors import ConfigError
+from peer_helpers import make_dataset, unlabelled_kitti  # noqa: F401 (fixture)
 
 CFG = ROOT_DIR / "cfgs" / "peer_models" / "second_tiny_occupancy_mae_kitti.yaml"
-
-
-@pytest.fixture(scope="module")
-def unlabelled_kitti(tmp_path_factory):
-    root = tmp_path_factory.mktemp("occ_kitti")
-    kitti_writer.write_dataset(root, 2, 0, seed=0, lidar=sensor.hdl64e(512), log=lambda *a: None)
-    shutil.rmtree(root / "training" / "label_2")
-    return root
-
-
-def _dataset(cfg, root):
-    data_cfg = copy.deepcopy(cfg.DATA_CONFIG)
-    data_cfg.DATA_PATH = str(root)
-    data_cfg.DATA_SPLIT = EasyDict({"train": "train", "test": "train"})
-    dataset, loader, _ = build_dataloader(data_cfg, cfg.CLASS_NAMES, batch_size=2, dist=False, workers=0,
-                                          training=True, logger=logging.getLogger("tests.peers"))
-    return dataset, loader
 
 
 def test_range_aware_keep_takes_exact_shares_per_frame_and_bucket():
@@ -85,7 +65,7 @@ def test_loss_is_lowest_for_the_true_occupancy():
 
 def test_masked_voxels_leave_the_input_and_are_predicted(unlabelled_kitti):
     cfg = cfg_from_yaml_file(CFG, EasyDict())
-    dataset, loader = _dataset(cfg, unlabelled_kitti)
+    dataset, loader = make_dataset(cfg, unlabelled_kitti)
     torch.manual_seed(0)
     model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), dataset)
     batch = load_data_to_device(next(iter(loader)), "cpu")
@@ -107,7 +87,7 @@ def test_pretraining_steps_lower_the_loss_and_the_backbone_loads_into_second(unl
 
     cfg = cfg_from_yaml_file(CFG, EasyDict())
     cfg.MODEL.OCCUPANCY_MAE.TARGET_STRIDE = 2
-    dataset, loader = _dataset(cfg, unlabelled_kitti)
+    dataset, loader = make_dataset(cfg, unlabelled_kitti)
     torch.manual_seed(0)
     np.random.seed(0)
     model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), dataset)
@@ -132,7 +112,7 @@ def test_pretraining_steps_lower_the_loss_and_the_backbone_loads_into_second(unl
 
 def test_bad_occupancy_cfg_is_a_one_line_error(unlabelled_kitti):
     cfg = cfg_from_yaml_file(CFG, EasyDict())
-    dataset, _ = _dataset(cfg, unlabelled_kitti)
+    dataset, _ = make_dataset(cfg, unlabelled_kitti)
     for block, message in (({"MASKED": 0.5}, "unknown key"), ({"MASK": {"RATIO": 0.9, "RATIO_OFFSETS": [0, 0.2, 0]}},
                                                               "must lie in \\[0, 1\\)"),
                            ({"MASK": {"DISTANCE": "miles"}}, "DISTANCE: expected one of")):

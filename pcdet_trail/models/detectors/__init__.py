@@ -3,6 +3,7 @@ from pcdet_trail.models.detectors.centerpoint import CenterPoint
 from pcdet_trail.models.detectors.detector3d_template import Detector3DTemplate
 from pcdet_trail.models.detectors.occupancy_mae import OccupancyMAEPretrain
 from pcdet_trail.models.detectors.PartA2_net import PartA2Net
+from pcdet_trail.models.detectors.point_contrast import PointContrastPretrain
 from pcdet_trail.models.detectors.pointrcnn import PointRCNN
 from pcdet_trail.models.detectors.pv_rcnn import PVRCNN
 from pcdet_trail.models.detectors.second_net import SECONDNet
@@ -20,6 +21,7 @@ __all__ = {
     "PartA2Net": PartA2Net,
     "TrailPretrain": TrailPretrain,
     "OccupancyMAEPretrain": OccupancyMAEPretrain,
+    "PointContrastPretrain": PointContrastPretrain,
     "VoxelRCNN": VoxelRCNN,
 }
 

@@ -49,8 +49,6 @@ class OccupancyMAEPretrain(PretrainTemplate):
         self.occupancy_decoder = OccupancyDecoder(int(self.backbone_3d.num_point_features), depth_in, self.grid_dhw,
                                                   tuple(int(c) for c in block.get("DECODER_CHANNELS", (32, 8))),
                                                   self.target_stride)
-        self.mask_generator = torch.Generator().manual_seed(0)  # re-seeded by the first step (see forward)
-        self._seeded = False
 
     @staticmethod
     def _encoded_depth(depth: int) -> int:
@@ -64,13 +62,11 @@ class OccupancyMAEPretrain(PretrainTemplate):
     def mask_voxels(self, batch_dict: dict) -> dict:
         """Drops the masked voxels from `voxel_features` / `voxel_coords`; the unmasked coords stay under
         `occupancy_voxel_coords`, the masked ones under `occupancy_masked_coords`."""
-        if not self._seeded:  # follows torch's seed (scripts/train.py --seed), drawn once
-            self.mask_generator.manual_seed(int(torch.randint(0, 2 ** 31 - 1, (1,)).item()))
-            self._seeded = True
         coords = batch_dict["voxel_coords"]
         distances = voxel_distances(coords, self.dataset.voxel_size, self.dataset.point_cloud_range,
                                     self.mask_cfg.distance)
-        keep = range_aware_keep(distances.cpu(), coords[:, 0].long().cpu(), self.mask_cfg, self.mask_generator)
+        keep = range_aware_keep(distances.cpu(), coords[:, 0].long().cpu(), self.mask_cfg,
+                                self.pretext_generator())
         keep = keep.to(coords.device)
         if not bool(keep.any()):
             raise ValueError("OccupancyMAEPretrain: every voxel of the batch was masked; lower "

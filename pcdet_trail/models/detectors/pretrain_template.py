@@ -34,6 +34,14 @@ class PretrainTemplate(Detector3DTemplate):
         self.module_topology = ["vfe", "backbone_3d", "map_to_bev_module", "backbone_2d"]
         self.module_list = self.build_networks()
         self.uses_bev = self.backbone_2d is not None or self.map_to_bev_module is not None
+        self._generator = None
+
+    def pretext_generator(self) -> torch.Generator:
+        """The CPU generator of the pretext's own draws (masks, samples), seeded once from torch's global seed
+        (`scripts/train.py --seed`) on first use, so a run is repeatable and the draws do not move torch's stream."""
+        if self._generator is None:
+            self._generator = torch.Generator().manual_seed(int(torch.randint(0, 2 ** 31 - 1, (1,)).item()))
+        return self._generator
 
     def backbone_channels(self) -> int:
         """C of `spatial_features_2d` (OpenPCDet's `num_bev_features`) or of `point_features`."""
