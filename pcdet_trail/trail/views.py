@@ -38,7 +38,9 @@ from ..utils import common_utils
 from ..utils.errors import ConfigError
 from .proposals import bev_farthest_point_sample, ego_mask, ransac_ground_mask
 
-_AUG_KEYS = {"FLIP_X", "FLIP_Y", "ROT_RANGE", "SCALE_RANGE", "TRANSLATE_STD", "DROPOUT", "MAX_POINTS"}
+_AUG_KEYS = {"FLIP_X", "FLIP_Y", "ROT_RANGE", "SCALE_RANGE", "TRANSLATE_STD", "DROPOUT", "MAX_POINTS", "CUBOID_CROP",
+             "CUBOID_DROP"}
+_CROP_KEYS = {"RATIO", "ASPECT", "MIN_POINTS", "TRIES"}
 _GROUND_KEYS = {"ENABLED", "DISTANCE_THRESHOLD", "MAX_TRIALS", "FIT_POINTS", "MARK_RATIO", "SEED"}
 _TOP_KEYS = {"ENABLED", "PRESET", "SHARED_AUG", "VIEW_AUG", "NUM_RESERVED", "CENTRAL_RATIO", "EGO_HALF_SIZE",
              "GROUND", "NUM_PROPOSALS", "MAX_OVERLAP"}
@@ -121,6 +123,14 @@ class AugConfig:
     translate_std: Tuple[float, float, float] = (0.0, 0.0, 0.0)
     dropout: float = 0.0  # fraction of the non-reserved points dropped
     max_points: Optional[int] = None  # cap on the points of a view (reserved first)
+    # DepthContrast's views (datasets/transforms/augment3d.py `randomcuboidLidar`, `randomdrop`): a BEV box of each
+    # side U[RATIO] × the cloud's x / y extent (sides' ratio >= ASPECT, > MIN_POINTS inside, TRIES draws) is kept;
+    # then a box of CUBOID_DROP × the extent per axis, centred on a random point, is removed. None / 0: off
+    crop_ratio: Optional[Tuple[float, float]] = None
+    crop_aspect: float = 0.75
+    crop_min_points: int = 10000
+    crop_tries: int = 100
+    cuboid_drop: float = 0.0
 
     @classmethod
     def from_cfg(cls, block: Optional[dict], where: str, defaults: "AugConfig") -> "AugConfig":
@@ -139,7 +149,25 @@ class AugConfig:
             raise ConfigError(f"{where}.DROPOUT: expected a fraction in [0, 1), got {out.dropout}")
         max_points = block.get("MAX_POINTS", out.max_points)
         out.max_points = None if max_points in (None, -1) else int(max_points)
+        out._crop_from_cfg(block, where)
         return out
+
+    def _crop_from_cfg(self, block: dict, where: str) -> None:
+        crop = block.get("CUBOID_CROP", None)
+        if crop is not None:
+            crop = dict(crop)
+            _check_keys(crop, _CROP_KEYS, f"{where}.CUBOID_CROP")
+            self.crop_ratio = _range_pair(crop.get("RATIO", (0.5, 1.0)), f"{where}.CUBOID_CROP.RATIO")
+            if not 0.0 < self.crop_ratio[0] <= self.crop_ratio[1] <= 1.0:
+                raise ConfigError(f"{where}.CUBOID_CROP.RATIO: expected 0 < low <= high <= 1, got "
+                                  f"{list(self.crop_ratio)}")
+            self.crop_aspect = float(crop.get("ASPECT", self.crop_aspect))
+            self.crop_min_points = int(crop.get("MIN_POINTS", self.crop_min_points))
+            self.crop_tries = int(crop.get("TRIES", self.crop_tries))
+        self.cuboid_drop = float(block.get("CUBOID_DROP", self.cuboid_drop) or 0.0)
+        if not 0.0 <= self.cuboid_drop < 1.0:
+            raise ConfigError(f"{where}.CUBOID_DROP: expected a fraction of the extent in [0, 1), got "
+                              f"{self.cuboid_drop}")
 
 
 @dataclass
@@ -242,6 +270,41 @@ def _keep_after_dropout(num_points: int, reserved: np.ndarray, aug: AugConfig,
     return np.sort(np.concatenate([reserved, kept]))
 
 
+def cuboid_crop(xyz: np.ndarray, aug: AugConfig, rng: np.random.Generator) -> np.ndarray:
+    """(M,) bool: inside a random BEV box (DepthContrast's `randomcuboidLidar`): sides U[RATIO] × the x / y extent,
+    their ratio >= ASPECT, centred on a random point; the first of TRIES boxes holding > MIN_POINTS points, else
+    every point."""
+    extent = xyz[:, :2].max(axis=0) - xyz[:, :2].min(axis=0)  # (2,)
+    for _ in range(aug.crop_tries):
+        sides = rng.uniform(aug.crop_ratio[0], aug.crop_ratio[1], size=2) * extent
+        if sides.min() / max(sides.max(), 1e-9) < aug.crop_aspect:
+            continue
+        centre = xyz[rng.integers(len(xyz)), :2]
+        inside = np.all(np.abs(xyz[:, :2] - centre) <= sides / 2.0, axis=1)
+        if inside.sum() > aug.crop_min_points:
+            return inside
+    return np.ones(len(xyz), dtype=bool)
+
+
+def cuboid_drop(xyz: np.ndarray, aug: AugConfig, rng: np.random.Generator) -> np.ndarray:
+    """(M,) bool: outside a box of CUBOID_DROP × the cloud's extent per axis centred on a random point
+    (DepthContrast's `randomdrop`)."""
+    extent = xyz.max(axis=0) - xyz.min(axis=0)  # (3,)
+    centre = xyz[rng.integers(len(xyz))]
+    return ~np.all(np.abs(xyz - centre) <= aug.cuboid_drop * extent / 2.0, axis=1)
+
+
+def _crop_and_drop(xyz: np.ndarray, aug: AugConfig, rng: np.random.Generator) -> np.ndarray:
+    """(M,) bool: the points a view keeps after its cuboid crop and drop (all when both are off; no draw then)."""
+    keep = np.ones(len(xyz), dtype=bool)
+    if aug.crop_ratio is not None and len(xyz):
+        keep &= cuboid_crop(xyz, aug, rng)
+    if aug.cuboid_drop > 0 and keep.any():
+        rows = np.nonzero(keep)[0]
+        keep[rows] &= cuboid_drop(xyz[rows, :3], aug, rng)
+    return keep
+
+
 @dataclass
 class PairedViews:
     """Two views of one cloud; index arrays refer to rows of the original (loaded) cloud."""
@@ -284,6 +347,7 @@ def make_paired_views(points: np.ndarray, cfg: TrailViewsConfig, point_cloud_ran
     present = np.ones(len(points), dtype=bool)
     for _ in range(2):
         keep = _keep_after_dropout(len(points), reserved, cfg.view, rng)
+        keep = keep[_crop_and_drop(base[keep, :3], cfg.view, rng)]
         view_matrix = sample_transform(cfg.view, rng)
         view = apply_transform(base[keep], view_matrix)
         inside = common_utils.mask_points_by_range(view, point_cloud_range)

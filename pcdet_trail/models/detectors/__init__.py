@@ -1,5 +1,6 @@
 """Detector registry (OpenPCDet's `__all__` dict of `MODEL.NAME` -> class) and `build_detector`."""
 from pcdet_trail.models.detectors.centerpoint import CenterPoint
+from pcdet_trail.models.detectors.depth_contrast import DepthContrastPretrain
 from pcdet_trail.models.detectors.detector3d_template import Detector3DTemplate
 from pcdet_trail.models.detectors.occupancy_mae import OccupancyMAEPretrain
 from pcdet_trail.models.detectors.PartA2_net import PartA2Net
@@ -22,6 +23,7 @@ __all__ = {
     "TrailPretrain": TrailPretrain,
     "OccupancyMAEPretrain": OccupancyMAEPretrain,
     "PointContrastPretrain": PointContrastPretrain,
+    "DepthContrastPretrain": DepthContrastPretrain,
     "VoxelRCNN": VoxelRCNN,
 }
 
