@@ -198,3 +198,38 @@ def test_smoke_self_supervised_init_is_made_once_and_fingerprinted(tmp_path, mon
     monkeypatch.setattr(inits, "pretrain_sets", lambda init: real_sets(init) + ["MODEL.TRAIL.DESCRIPTOR.K", "5"])
     with pytest.raises(SystemExit, match="another cfg"):
         campaign_main(args)
+
+
+def test_peer_inits_pretrain_their_own_cfg_as_trail_does():
+    """The peer methods are campaign inits: their own cfg, no TraIL overrides, the same frames / steps / batch as
+    `trail`, and a fingerprint of their own."""
+    from benchmarks.campaign import inits
+
+    protocol = get_protocol("v2")
+    trail = inits.pretrain_train_args(protocol, "trail", Path("data"), Path("out"))
+    for init in ("pointcontrast", "depthcontrast", "occupancy_mae"):
+        args = inits.pretrain_train_args(protocol, init, Path("data"), Path("out"))
+        assert args[args.index("--cfg_file") + 1] == inits.PRETRAIN_CFGS[init] and (REPO / inits.PRETRAIN_CFGS[init]).is_file()
+        assert args[args.index("--set"):] == ["--set", "DATA_CONFIG.DATA_PATH", "data"]
+        strip = lambda a: [x for i, x in enumerate(a) if i != a.index("--cfg_file") + 1 and x != "--set"  # noqa: E731
+                           and i < a.index("--set")]
+        assert strip(args) == strip(trail)
+    maker = inits.InitMaker(Path("w"), protocol, lambda s, f: Path("w"), lambda *a: 0.0)
+    prints = {maker.fingerprint(i) for i in inits.PRETRAINED_INITS}
+    assert len(prints) == len(inits.PRETRAINED_INITS)
+
+
+@pytest.mark.slow
+def test_smoke_occupancy_mae_init_transfers_its_3d_backbone(tmp_path):
+    """A peer init end to end: Occupancy-MAE pre-trained through train.py, only its backbone_3d exported (the
+    release trains no BEV backbone), fine-tuned from it."""
+    work, results = tmp_path / "work", tmp_path / "results"
+    args = ["run", "--protocol", "smoke", "--plan", "main", "--inits", "occupancy_mae", "--ratios", "0.2", "--seeds",
+            "0", "--jobs", "1", "--work", str(work), "--results", str(results)]
+    assert campaign_main(args) == 0
+    record = json.loads((results / "smoke" / "second_occupancy_mae_r20_sub0_nui0.json").read_text())
+    made = sorted((work / "inits").glob("occupancy_mae_s7_8_i4_*"))
+    assert len(made) == 1 and record["init_fingerprint"].startswith(made[0].name.rsplit("_", 1)[1])
+    state = torch.load(made[0] / "backbone.pth", map_location="cpu", weights_only=False)["model_state"]
+    assert {k.split(".")[0] for k in state} == {"backbone_3d"}
+    assert "OccupancyMAEPretrain" in (made[0] / "run.log").read_text()

@@ -14,6 +14,9 @@
   off, ProposalContrast's encoder). Their folder is named by the sha256 of the final pre-training cfg
   (`fingerprint`), so a changed shipped cfg makes a new init instead of reusing a stale one, and every result
   file records the fingerprint its init was made with.
+* `pointcontrast` / `depthcontrast` / `occupancy_mae`: the peer methods (`pcdet_trail/peers/`), each its shipped
+  CPU-size cfg (`PRETRAIN_CFGS`, `cfgs/peer_models/`) pre-trained exactly as `trail` (same frames, steps, batch,
+  seed), fingerprinted the same way.
 """
 from __future__ import annotations
 
@@ -59,11 +62,14 @@ def supervised_train_args(protocol: Protocol, data: Path, out_dir: Path) -> List
 
 
 def pretrain_sets(init: str) -> List[str]:
-    """`--set` overrides of PRETRAIN_CFG that make the self-supervised init `init`."""
+    """`--set` overrides of the init's pre-training cfg (`PRETRAIN_CFGS`) that make the self-supervised init
+    `init` (the label-efficiency driver's variant for TraIL-Det's cfg; none for a peer method's own cfg)."""
     from benchmarks.label_efficiency import VARIANTS
 
     if init not in PRETRAINED_INITS:
         raise ValueError(f"{init}: not a self-supervised init ({', '.join(PRETRAINED_INITS)})")
+    if PRETRAIN_CFGS[init] != PRETRAIN_CFG:
+        return []
     return [str(x) for x in VARIANTS[init]]
 
 
@@ -71,12 +77,17 @@ def pretrain_train_args(protocol: Protocol, init: str, data: Path, out_dir: Path
     """scripts/train.py arguments of a self-supervised init's pre-training (labels never read)."""
     train_frames = protocol.pretrain_frames // 2
     epochs = max(1, math.ceil(protocol.pretrain_iters / math.ceil(train_frames / PRETRAIN_BATCH)))
-    return ["--cfg_file", PRETRAIN_CFG, "--output_dir", str(out_dir), "--epochs", str(epochs),
+    return ["--cfg_file", PRETRAIN_CFGS[init], "--output_dir", str(out_dir), "--epochs", str(epochs),
             "--batch_size", str(PRETRAIN_BATCH), "--workers", "0", "--max_ckpt_save_num", "1",
             "--logger_iter_interval", "50", "--set", "DATA_CONFIG.DATA_PATH", str(data), *pretrain_sets(init)]
 
 
-PRETRAINED_INITS = ("trail", "proposalcontrast")
+# self-supervised init -> its pre-training cfg (the peers: issue 35's methods on the same backbone, frames and steps)
+PRETRAIN_CFGS = {"trail": PRETRAIN_CFG, "proposalcontrast": PRETRAIN_CFG,
+                 "pointcontrast": "cfgs/peer_models/second_tiny_pointcontrast_kitti.yaml",
+                 "depthcontrast": "cfgs/peer_models/second_tiny_depthcontrast_kitti.yaml",
+                 "occupancy_mae": "cfgs/peer_models/second_tiny_occupancy_mae_kitti.yaml"}
+PRETRAINED_INITS = tuple(PRETRAIN_CFGS)
 
 
 def random_backbone_state(cfg_file: str, data: Path, torch_seed: int) -> Dict:

@@ -19,7 +19,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Iterable, List, Sequence
 
-INITS = ("scratch", "supervised", "random_reseed", "trail", "proposalcontrast")
+INITS = ("scratch", "supervised", "random_reseed", "trail", "proposalcontrast", "pointcontrast", "depthcontrast",
+         "occupancy_mae")
 CONTROL_INITS = ("scratch", "supervised", "random_reseed")
 
 

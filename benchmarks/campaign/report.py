@@ -35,7 +35,8 @@ def present(records: Sequence[Dict]) -> List[str]:
 CLASSES = ("Car", "Pedestrian", "Cyclist")
 LABELS = {"scratch": "Scratch", "supervised": "Positive control: backbone trained with labels",
           "random_reseed": "Negative control: re-seeded random backbone",
-          "trail": "TraIL-Det", "proposalcontrast": "ProposalContrast"}
+          "trail": "TraIL-Det", "proposalcontrast": "ProposalContrast", "pointcontrast": "PointContrast",
+          "depthcontrast": "DepthContrast", "occupancy_mae": "Occupancy-MAE"}
 
 
 def value(record: Dict, weights: str = "final", cls: Optional[str] = None) -> Optional[float]:
