@@ -81,6 +81,11 @@ SETTINGS: Dict[str, List[str]] = {
                               "MODEL.TRAIL.DESCRIPTOR.POINT_SET", "shared", "MODEL.TRAIL.DESCRIPTOR.EMBED", "bn"],
     "pc_scene_bn": [*PC_VIEWS, "MODEL.TRAIL.DESCRIPTOR.BALL_SCALE", "scene", "MODEL.TRAIL.DESCRIPTOR.EMBED", "bn"],
 }
+# the peer methods (issue 35), each its own shipped cfg as the campaign's init uses it (no TraIL health: the probe only)
+PEER_CFGS = {"pointcontrast": "cfgs/peer_models/second_tiny_pointcontrast_kitti.yaml",
+             "depthcontrast": "cfgs/peer_models/second_tiny_depthcontrast_kitti.yaml",
+             "occupancy_mae": "cfgs/peer_models/second_tiny_occupancy_mae_kitti.yaml"}
+SETTINGS.update({name: [] for name in PEER_CFGS})
 
 
 def run_logged(cmd: Sequence, log: Path) -> float:
@@ -106,10 +111,10 @@ def pretrain(work: Path, name: str, steps: int, interval: int) -> Dict:
     out = work / "runs" / f"{name}_i{steps}"
     epochs = max(1, math.ceil(steps / (PRETRAIN_DATA[1] // 2)))
     ckpt = out / "ckpt" / f"checkpoint_epoch_{epochs}.pth"
-    args = ["--cfg_file", PRETRAIN_CFG, "--output_dir", out, "--epochs", epochs, "--batch_size", 1, "--workers", 0,
-            "--max_ckpt_save_num", 1, "--logger_iter_interval", interval, "--seed", 0,
-            "--set", "DATA_CONFIG.DATA_PATH", simulated(work, *PRETRAIN_DATA), "MODEL.TRAIL.HEALTH.INTERVAL", interval,
-            *SETTINGS[name]]
+    health_sets = [] if name in PEER_CFGS else ["MODEL.TRAIL.HEALTH.INTERVAL", interval]
+    args = ["--cfg_file", PEER_CFGS.get(name, PRETRAIN_CFG), "--output_dir", out, "--epochs", epochs, "--batch_size",
+            1, "--workers", 0, "--max_ckpt_save_num", 1, "--logger_iter_interval", interval, "--seed", 0,
+            "--set", "DATA_CONFIG.DATA_PATH", simulated(work, *PRETRAIN_DATA), *health_sets, *SETTINGS[name]]
     wall = 0.0
     if not ckpt.is_file():
         wall = run_logged([sys.executable, "scripts/train.py", *args], out / "run.log")
@@ -117,10 +122,13 @@ def pretrain(work: Path, name: str, steps: int, interval: int) -> Dict:
             "command": "python scripts/train.py " + " ".join(str(a) for a in args).replace(str(work), "<work>")}
 
 
-def health(run: Dict) -> Dict:
+def health(run: Dict, name: str) -> Dict:
+    """The TraIL-Det health check of the run's log (a peer method has none: verdict None)."""
     from pcdet_trail.tools.pretext_health import last_step, shortcut_records
     from pcdet_trail.trail.health import pretext_health
 
+    if name in PEER_CFGS:
+        return {"verdict": None, "measures": []}
     log = run["out"] / "tensorboard"
     records = shortcut_records(log)
     return {"verdict": pretext_health(records, last_step(log)), "measures": records}
@@ -154,27 +162,41 @@ def screen(args) -> None:
         reference, supervised = probed["random init, seed 0"], probed.get("supervised", {})
     for name in todo:
         run = pretrain(work, name, args.steps, args.interval)
-        checked = health(run)
+        checked = health(run, name)
         probed = probe(work, {name: run["ckpt"]}, 0)[name]
         record = {"setting": name, "overrides": SETTINGS[name], "steps": args.steps, "interval": args.interval,
                   "command": run["command"], "wall_s": run["wall_s"], "health": checked,
                   "probe": probed, "probe_random_init": reference, "probe_supervised": supervised,
-                  "pretrain_cfg": PRETRAIN_CFG,
+                  "pretrain_cfg": PEER_CFGS.get(name, PRETRAIN_CFG),
                   "finished": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
         path = RESULTS / f"{name}_i{args.steps}.json"
         tmp = path.with_suffix(".json.tmp")
         tmp.write_text(json.dumps(record, indent=1) + "\n")
         tmp.replace(path)
-        v = checked["verdict"]
-        print(f"[screen] {name}: ipd_acc {v['final_ipd_acc']:.1f}, geometry gap {v['geometry_gap']:.1f}, features gap "
-              f"{v['features_gap']:.1f}, health {'passed' if v['passed'] else 'FAILED'}; probe Car AP "
+        print(f"[screen] {name}: {_verdict_line(checked['verdict'])}; probe Car AP "
               f"{probed.get('Car_ap', float('nan')):.3f} (random {reference.get('Car_ap', float('nan')):.3f})",
               flush=True)
         if args.commit:
             commit(path)
 
 
+def _verdict_line(v: Optional[Dict]) -> str:
+    if v is None:
+        return "no TraIL health check (a peer method)"
+    return (f"ipd_acc {v['final_ipd_acc']:.1f}, geometry gap {v['geometry_gap']:.1f}, features gap "
+            f"{v['features_gap']:.1f}, health {'passed' if v['passed'] else 'FAILED'}")
+
+
+def _health_cells(v: Optional[Dict]) -> str:
+    if v is None:
+        return "— | — | — | — | — | — |"
+    return (f"{v['final_ipd_acc']:.1f} | {v['geometry_gap']:.1f} | {v['features_gap']:.1f} | "
+            f"{v['early_max_ipd_acc']:.1f} | {'passed' if v['passed'] else 'failed'} |")
+
+
 def report(results: Path = RESULTS) -> str:
+    from pcdet_trail.trail.health import pretext_health
+
     lines = ["| setting | steps | ipd_acc (end) | − geometry permuted | − features permuted | max ipd_acc, first 10 % "
              "| health | probe Car AP | Ped AP | heading R² | offset R² | random init Car AP | supervised Car AP "
              "| pre-train min |",
@@ -182,9 +204,10 @@ def report(results: Path = RESULTS) -> str:
     for path in sorted(results.glob("*.json")):
         r = json.loads(path.read_text())
         v, p, ref, sup = r["health"]["verdict"], r["probe"], r["probe_random_init"] or {}, r.get("probe_supervised") or {}
-        lines.append(f"| {r['setting']} | {r['steps']} | {v['final_ipd_acc']:.1f} | {v['geometry_gap']:.1f} | "
-                     f"{v['features_gap']:.1f} | {v['early_max_ipd_acc']:.1f} | {'passed' if v['passed'] else 'failed'} "
-                     f"| {p.get('Car_ap', float('nan')):.3f} | {p.get('Pedestrian_ap', float('nan')):.3f} | "
+        if v is not None and r["health"].get("measures"):  # today's criteria (health.pretext_health) on the log
+            v = pretext_health(r["health"]["measures"], r["steps"])
+        lines.append(f"| {r['setting']} | {r['steps']} | {_health_cells(v)} "
+                     f"{p.get('Car_ap', float('nan')):.3f} | {p.get('Pedestrian_ap', float('nan')):.3f} | "
                      f"{p.get('heading_r2', float('nan')):.3f} | {p.get('offset_r2', float('nan')):.3f} | "
                      f"{ref.get('Car_ap', float('nan')):.3f} | {sup.get('Car_ap', float('nan')):.3f} | "
                      f"{r['wall_s'] / 60:.1f} |")

@@ -43,8 +43,9 @@ def format_report(records: List[Dict[str, float]], verdict: Dict[str, object]) -
                      f"{r.get('ipd_acc_features_permuted', float('nan')):.1f} | {r.get('ipd_acc_chance', float('nan')):.2f} |")
     lines += ["",
               f"descriptor used: {'yes' if verdict['descriptor_used'] else 'NO'} (intact − geometry-permuted "
-              f"{verdict['geometry_gap']:.1f} points over the second half, needs >= {USED_MARGIN:g}; intact − "
-              f"features-permuted {verdict['features_gap']:.1f})",
+              f"{verdict['geometry_gap']:.1f} points over the second half, needs >= {USED_MARGIN:g})",
+              f"backbone used: {'yes' if verdict['backbone_used'] else 'NO'} (intact − features-permuted "
+              f"{verdict['features_gap']:.1f} points, needs >= {USED_MARGIN:g})",
               f"not solved early: {'yes' if verdict['not_solved_early'] else 'NO'} (highest ipd_acc in the first "
               f"{EARLY_FRACTION:.0%} of the steps {verdict['early_max_ipd_acc']:.1f} %, solved from {SOLVED_ACC:g} %)",
               f"pretext health: {'PASSED' if verdict['passed'] else 'FAILED'}"]

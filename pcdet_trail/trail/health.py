@@ -28,7 +28,8 @@ whose permutation leaves the accuracy where it was is an input the pretext does 
 * it is still at chance after `WARMUP` steps: `ipd_acc` < CHANCE_FACTOR x chance.
 
 `pretext_health(records, total_steps)` is the after-the-run check of the shipped cfgs (docs/trail_method.md,
-"Health"): the descriptor measurably used, the pretext not solved in the first 10 % of the steps.
+"Health"): the descriptor and the backbone each measurably used, the pretext not solved in the first 10 % of the
+steps.
 """
 from __future__ import annotations
 
@@ -198,8 +199,10 @@ def pretext_health(records: Iterable[Dict[str, float]], total_steps: int) -> Dic
     """The after-the-run health check from the logged scalars (dicts with 'step' and the shortcut measures).
 
     descriptor_used: over the measures of the last half of the run, ipd_acc exceeds ipd_acc_geometry_permuted by
-    >= USED_MARGIN points on average; not_solved_early: every measure in the first EARLY_FRACTION of the steps has
-    ipd_acc < SOLVED_ACC. Returns both, the numbers behind them, and 'passed'.
+    >= USED_MARGIN points on average; backbone_used: the same for ipd_acc_features_permuted (a pretext the descriptor
+    alone solves teaches the backbone nothing: BENCHMARKS.md, `paper_scene_shared_bn`, probe below a random init);
+    not_solved_early: every measure in the first EARLY_FRACTION of the steps has ipd_acc < SOLVED_ACC. Returns the
+    three, the numbers behind them, and 'passed' (all three).
     """
     measured = [r for r in records if "ipd_acc_geometry_permuted" in r and "step" in r]
     if not measured:
@@ -209,8 +212,9 @@ def pretext_health(records: Iterable[Dict[str, float]], total_steps: int) -> Dic
     gap = sum(r["ipd_acc"] - r["ipd_acc_geometry_permuted"] for r in late) / len(late)
     feature_gap = sum(r["ipd_acc"] - r["ipd_acc_features_permuted"] for r in late) / len(late)
     early_max = max((r["ipd_acc"] for r in early), default=float("nan"))
-    out = {"descriptor_used": gap >= USED_MARGIN, "geometry_gap": gap, "features_gap": feature_gap,
+    out = {"descriptor_used": gap >= USED_MARGIN, "backbone_used": feature_gap >= USED_MARGIN, "geometry_gap": gap,
+           "features_gap": feature_gap,
            "not_solved_early": not early or early_max < SOLVED_ACC, "early_max_ipd_acc": early_max,
            "final_ipd_acc": late[-1]["ipd_acc"], "measures": len(measured)}
-    out["passed"] = bool(out["descriptor_used"] and out["not_solved_early"])
+    out["passed"] = bool(out["descriptor_used"] and out["backbone_used"] and out["not_solved_early"])
     return out

@@ -24,6 +24,7 @@ def test_a_run_that_uses_its_descriptor_passes(tmp_path, capsys):
     assert pretext_health.main([str(tmp_path / "used")]) == 0
     out = capsys.readouterr().out
     assert "| 200 | 80.0 | 50.0 | 0.5 | 0.39 |" in out and "pretext health: PASSED" in out
+    assert "backbone used: yes" in out
     records = pretext_health.shortcut_records(tmp_path / "used" / "tensorboard")
     assert [r["step"] for r in records] == [1] + list(range(20, 201, 20))
 

@@ -111,10 +111,13 @@ def test_pretext_health_check_from_logged_scalars():
     used = [{"step": s, "ipd_acc": min(95.0, s / 2), "ipd_acc_geometry_permuted": min(95.0, s / 2) * 0.5,
              "ipd_acc_features_permuted": 1.0} for s in range(10, 201, 10)]
     out = health.pretext_health(used, total_steps=200)
-    assert out["passed"] and out["descriptor_used"] and out["not_solved_early"]
+    assert out["passed"] and out["descriptor_used"] and out["backbone_used"] and out["not_solved_early"]
     assert out["geometry_gap"] == pytest.approx(38.5) and out["measures"] == 20
     ignored = [dict(r, ipd_acc_geometry_permuted=r["ipd_acc"] - 1.0) for r in used]
     assert not health.pretext_health(ignored, 200)["descriptor_used"]
+    geometry_only = [dict(r, ipd_acc_features_permuted=r["ipd_acc"] - 2.0) for r in used]  # the TraIL alone solves it
+    result = health.pretext_health(geometry_only, 200)
+    assert result["descriptor_used"] and not result["backbone_used"] and not result["passed"]
     early = [dict(r, ipd_acc=99.0) for r in used]  # solved from the first measure on
     result = health.pretext_health(early, 200)
     assert not result["not_solved_early"] and not result["passed"] and result["early_max_ipd_acc"] == 99.0
