@@ -122,6 +122,9 @@ PARALLEL_SPEEDUP = 1.5
 _SHIFT_ONLY = {"FLIP_X": False, "FLIP_Y": False, "ROT_RANGE": [0.0, 0.0], "SCALE_RANGE": [1.0, 1.0],
                "TRANSLATE_STD": [2.0, 2.0, 0.2]}
 VIEWS = {"paper": {"FLIP_X": True, "FLIP_Y": True, "ROT_RANGE": [-3.14159265, 3.14159265], "SCALE_RANGE": [0.5, 1.5]},
+         # ProposalContrast's released per-view flips / yaw / scale: the shipped second_tiny_kitti.yaml's since 2026-12-24
+         "proposalcontrast": {"FLIP_X": True, "FLIP_Y": True, "ROT_RANGE": [-3.14159265, 3.14159265],
+                              "SCALE_RANGE": [0.8, 1.25], "TRANSLATE_STD": [0.0, 0.0, 0.0]},
          "translate": dict(_SHIFT_ONLY),
          "mild": {**_SHIFT_ONLY, "ROT_RANGE": [-0.39269908, 0.39269908], "SCALE_RANGE": [0.9, 1.1]},
          "translate_drop": {**_SHIFT_ONLY, "DROPOUT": 0.5}}

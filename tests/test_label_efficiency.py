@@ -261,12 +261,14 @@ def test_pretraining_takes_the_fine_tuning_voxels_by_default(tmp_path):
 
 
 def test_the_shipped_tiny_pretraining_cfg_is_the_benchmarks_in_domain_one(tmp_path):
-    """cfgs/trail_models/second_tiny_kitti.yaml is what the driver pre-trains in-domain with its defaults (views,
-    voxels): the model zoo entry's recipe, which `bash scripts/quickstart.sh` with QUICKSTART_PRETRAIN=1 runs."""
+    """cfgs/trail_models/second_tiny_kitti.yaml is what the driver pre-trains in-domain with `--views
+    proposalcontrast` (its per-view keys since 2026-12-24) and its default voxels: the campaign's `trail` init, which
+    `bash scripts/quickstart.sh` with QUICKSTART_PRETRAIN=1 runs."""
     from easydict import EasyDict
     from pcdet_trail.config import cfg_from_yaml_file
 
-    bench = le.Benchmark(le.parse_args(["--out", str(tmp_path), "--dry_run", "--pretrain_data", "kitti"]))
+    bench = le.Benchmark(le.parse_args(["--out", str(tmp_path), "--dry_run", "--pretrain_data", "kitti", "--views",
+                                        "proposalcontrast"]))
     made = le._plain(cfg_from_yaml_file(str(bench.pretrain_cfg("second")), EasyDict()))
     shipped = le._plain(cfg_from_yaml_file(str(REPO / "cfgs" / "trail_models" / "second_tiny_kitti.yaml"),
                                            EasyDict()))

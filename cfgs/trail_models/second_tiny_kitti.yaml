@@ -1,8 +1,10 @@
 # TraIL-Det pre-training at CPU size (tests, quick experiments): the backbone of cfgs/kitti_models/second_tiny.yaml
 # (slim BEV backbone; same module names and shapes), its 0.1 m voxels (at most 16000 per view) over a +-25.6 m
-# square range, 128 proposals, a small MAE / D&S head and a shift as the only per-view change. This is the cfg of
-# the label-efficiency benchmark's in-domain pre-training and of the model zoo entry
-# model_zoo/second_tiny_trail_sim_kitti.pth.xz (`bash scripts/quickstart.sh` with QUICKSTART_PRETRAIN=1 runs it).
+# square range, 128 proposals, a small MAE / D&S head, ProposalContrast's per-view flips / yaw / scale and the TraIL
+# in scene metres, standardised (the first setting whose pretext uses the TraIL, BENCHMARKS.md). This is the cfg of
+# the campaign's `trail` init and of the label-efficiency benchmark's in-domain pre-training (`--views paper`
+# keeps its per-view keys); the model zoo entry model_zoo/second_tiny_trail_sim_kitti.pth.xz was made from its
+# shift-only version of 2026-12-22 (`bash scripts/quickstart.sh` with QUICKSTART_PRETRAIN=1 runs this one).
 # The checkpoint loads with `scripts/train.py --cfg_file cfgs/kitti_models/second_tiny.yaml --pretrained_model <ckpt>`.
 _BASE_CONFIG_: cfgs/trail_models/second_kitti.yaml
 
@@ -28,10 +30,12 @@ DATA_CONFIG:
           }
     TRAIL_VIEWS:
         SHARED_AUG: {FLIP_X: True, FLIP_Y: True, ROT_RANGE: [-0.3925, 0.3925], SCALE_RANGE: [0.95, 1.05]}
-        # per view: a shift only. The paper's views (FLIP_X / FLIP_Y True, ROT_RANGE [-3.14159265, 3.14159265],
-        # SCALE_RANGE [0.5, 1.5]) cost 6.3 moderate mAP at 20 % of the labels against these (BENCHMARKS.md)
-        VIEW_AUG: {FLIP_X: False, FLIP_Y: False, ROT_RANGE: [0.0, 0.0], SCALE_RANGE: [1.0, 1.0],
-                   TRANSLATE_STD: [2.0, 2.0, 0.2], DROPOUT: 0.1, MAX_POINTS: 20000}
+        # per view (since 2026-12-24): ProposalContrast's released flips, any yaw and x[0.8, 1.25], dropout 0.1, the
+        # first setting of the pretext screen whose pretext uses both the TraIL and the backbone (BENCHMARKS.md,
+        # "Why the descriptor was unused"; with DESCRIPTOR BALL_SCALE scene + EMBED bn below). Until then: a shift
+        # only (TRANSLATE_STD [2.0, 2.0, 0.2], no flip / rotation / scaling), solved by the backbone alone
+        VIEW_AUG: {FLIP_X: True, FLIP_Y: True, ROT_RANGE: [-3.14159265, 3.14159265], SCALE_RANGE: [0.8, 1.25],
+                   TRANSLATE_STD: [0.0, 0.0, 0.0], DROPOUT: 0.1, MAX_POINTS: 20000}
         NUM_RESERVED: 3000
         CENTRAL_RATIO: 0.8
         EGO_HALF_SIZE: 3.0
@@ -65,6 +69,9 @@ MODEL:
             POINTS: cloud          # the TraIL over every point of the view within RADIUS (| pool | slots)
             NSAMPLE: 256           # ... the 256 nearest when the ball holds more (docs/cfg_reference.md)
             ROWS: rank             # how the TraIL rows meet the neighbour tokens (| point | tokens)
+            BALL_SCALE: scene      # the ball in the un-scaled scene's metres: the views' scale leaves the TraIL as it is
+            POINT_SET: view        # (shared: both views' TraIL identical, the pretext solved by the TraIL alone)
+            EMBED: bn              # the TraIL columns standardised before P* = F + TraIL (none: ignored by the encoder)
         MAE: {D_MODEL: 64, NUM_LAYERS: 3, NUM_HEADS: 4, FFN_CHANNELS: 128, DROPOUT: 0.0, RELATIVE_TO: input}
         HEAD: {HIDDEN: 64, EMBED: 32, NUM_PROTOTYPES: 16}
         LOSS: {ALPHA: 1.0, BETA: 0.005, TEMPERATURE: 0.1, EPSILON: 0.03, ITERATIONS: 3,

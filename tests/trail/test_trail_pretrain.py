@@ -76,7 +76,7 @@ def test_backbone_keys_are_those_of_the_fine_tuning_detector(tiny_batch):
     theirs = {k: v.shape for k, v in finetune.state_dict().items() if k.startswith(BACKBONE_MODULES)}
     assert ours == theirs and len(ours) > 50
     others = {k.split(".")[0] for k in model.state_dict() if not k.startswith(BACKBONE_MODULES)}
-    assert others == {"global_step", "trail_input", "trail_mae", "trail_head"}
+    assert others == {"global_step", "trail_input", "trail_mae", "trail_head", "trail_embed"}  # EMBED bn: its statistics
     assert model.has_predictions is False
 
 
@@ -107,7 +107,7 @@ def test_pretraining_steps_lower_the_loss(tiny_batch):
     {"DESCRIPTOR": {"ENABLED": False}},  # ProposalContrast-style baseline
     {"MAE": {"NUM_HEADS": 1, "NUM_LAYERS": 1, "D_MODEL": 64}},  # multi-head off
     {"DESCRIPTOR": {"RING_RESTRICTED": True, "LEXSORT": False, "CENTER_ROW": "first", "NORMALIZE": "radius",
-                    "POINTS": "slots"}},
+                    "POINTS": "slots", "BALL_SCALE": "view"}},
     {"DESCRIPTOR": {"RING_RESTRICTED": True}},  # R-TraIL over the whole ball (POINTS cloud)
     {"DESCRIPTOR": {"ROWS": "point", "NORMALIZE": "proposal_max"}},
     {"DESCRIPTOR": {"ROWS": "tokens", "RESIZE": [24, 7]}},
@@ -134,7 +134,7 @@ def test_cfg_variants_run(tiny_batch, overrides):
         assert bool(model.token_valid(group).all())
     if not model.trail_cfg.use_trail:
         assert isinstance(model.trail_input, torch.nn.Linear) and model.trail_input.in_features == 256  # no TraIL
-    if model.trail_cfg.embed != "none":  # P* = F (256) ⊕ the embedded TraIL (W_t for bn, EMBED_CHANNELS for mlp)
+    if model.trail_cfg.use_trail:  # P* = F (256) ⊕ the embedded TraIL (W_t for none / bn, EMBED_CHANNELS for mlp)
         width = 24 if model.trail_cfg.embed == "mlp" else 7
         assert model.trail_input.in_features == 256 + width
 
@@ -196,7 +196,7 @@ def test_descriptor_nsample_computes_the_trail_over_a_larger_ball_sample(tiny_ba
 
     cfg, dataset, batch = tiny_batch
     model_cfg = copy.deepcopy(cfg.MODEL)
-    model_cfg.TRAIL.DESCRIPTOR.update({"NSAMPLE": 64, "POINTS": "pool"})
+    model_cfg.TRAIL.DESCRIPTOR.update({"NSAMPLE": 64, "POINTS": "pool", "BALL_SCALE": "view"})
     model = build_network(model_cfg, len(cfg.CLASS_NAMES), dataset)
     model.eval()
     with torch.no_grad():
@@ -225,7 +225,7 @@ def test_default_trail_is_computed_over_the_nearest_points_of_the_whole_view(tin
     NSAMPLE nearest first, read from batch_dict['points'] itself (not from the random neighbour pool)."""
     cfg, dataset, batch = tiny_batch
     model_cfg = copy.deepcopy(cfg.MODEL)
-    model_cfg.TRAIL.DESCRIPTOR.NSAMPLE = 48
+    model_cfg.TRAIL.DESCRIPTOR.update({"NSAMPLE": 48, "BALL_SCALE": "view"})  # RADIUS in the view's metres
     model = build_network(model_cfg, len(cfg.CLASS_NAMES), dataset)
     assert model.trail_cfg.desc_points == "cloud"
     model.eval()
@@ -367,6 +367,6 @@ def test_ball_scale_and_point_set_errors(tiny_batch):
         with pytest.raises(ConfigError, match=message):
             build_network(model_cfg, 3, dataset)
     model_cfg = copy.deepcopy(cfg.MODEL)
-    model_cfg.TRAIL.DESCRIPTOR.update({"BALL_SCALE": "scene", "POINTS": "slots"})
+    model_cfg.TRAIL.DESCRIPTOR.update({"BALL_SCALE": "scene", "POINTS": "slots"})  # the shipped scene ball needs cloud
     with pytest.raises(ConfigError, match="BALL_SCALE scene needs POINTS cloud"):
         build_network(model_cfg, 3, dataset)

@@ -72,7 +72,7 @@ def test_pretrained_backbone_loads_into_fine_tuning_detectors(tmp_path, caplog, 
         if not key.startswith(BACKBONE_MODULES) and key != "global_step":
             torch.testing.assert_close(after[key], before[key], msg=key)
     assert f"loaded {len(backbone) + 1}/{len(after)}" in caplog.text  # + global_step
-    assert "skipped (not in the model: trail_head, trail_input, trail_mae)" in caplog.text
+    assert "skipped (not in the model: trail_embed, trail_head, trail_input, trail_mae)" in caplog.text
 
 
 @pytest.mark.parametrize("cfg_name,input_keys", [

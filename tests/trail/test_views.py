@@ -138,8 +138,8 @@ def test_bad_cfg_is_a_one_line_error():
 # DATA_CONFIG.TRAIL_VIEWS of cfgs/trail_models/second_tiny_kitti.yaml before it named `PRESET: translate`
 TINY_VIEWS_EXPLICIT = {
     "SHARED_AUG": {"FLIP_X": True, "FLIP_Y": True, "ROT_RANGE": [-0.3925, 0.3925], "SCALE_RANGE": [0.95, 1.05]},
-    "VIEW_AUG": {"FLIP_X": False, "FLIP_Y": False, "ROT_RANGE": [0.0, 0.0], "SCALE_RANGE": [1.0, 1.0],
-                 "TRANSLATE_STD": [2.0, 2.0, 0.2], "DROPOUT": 0.1, "MAX_POINTS": 20000},
+    "VIEW_AUG": {"FLIP_X": True, "FLIP_Y": True, "ROT_RANGE": [-3.14159265, 3.14159265], "SCALE_RANGE": [0.8, 1.25],
+                 "TRANSLATE_STD": [0.0, 0.0, 0.0], "DROPOUT": 0.1, "MAX_POINTS": 20000},
     "NUM_RESERVED": 3000, "CENTRAL_RATIO": 0.8, "EGO_HALF_SIZE": 3.0,
     "GROUND": {"ENABLED": True, "DISTANCE_THRESHOLD": 0.2, "MAX_TRIALS": 50, "FIT_POINTS": 5000, "MARK_RATIO": 0.7,
                "SEED": 0},
@@ -215,14 +215,16 @@ def test_identical_preset_gives_two_equal_views():
     np.testing.assert_array_equal(pairs.centers[0], pairs.centers[1])
 
 
-def test_second_tiny_cfg_views_are_the_translate_preset():
-    """The shipped cfg parses as its explicit values, and so does `PRESET: translate` with only its non-view keys (the
-    cfg itself must write the views out: its _BASE_CONFIG_ second_kitti.yaml does, and those keys win over a preset)."""
+def test_second_tiny_cfg_views_are_the_proposalcontrast_preset_at_its_point_budget():
+    """The shipped cfg parses as its explicit values, and so does `PRESET: proposalcontrast` with the cfg's point
+    budget (dropout 0.1, 20 000 points, 3 000 reserved) and its non-view keys (the cfg itself must write the views
+    out: its _BASE_CONFIG_ second_kitti.yaml does, and those keys win over a preset)."""
     explicit = views.TrailViewsConfig.from_cfg(TINY_VIEWS_EXPLICIT)
     shipped = cfg_from_yaml_file(ROOT_DIR / "cfgs" / "trail_models" / "second_tiny_kitti.yaml", EasyDict())
     assert views.TrailViewsConfig.from_cfg(shipped.DATA_CONFIG.TRAIL_VIEWS) == explicit
-    rest = {k: v for k, v in TINY_VIEWS_EXPLICIT.items() if k not in ("SHARED_AUG", "VIEW_AUG", "NUM_RESERVED")}
-    assert views.TrailViewsConfig.from_cfg({"PRESET": "translate", **rest}) == explicit
+    rest = {k: v for k, v in TINY_VIEWS_EXPLICIT.items() if k not in ("SHARED_AUG", "VIEW_AUG")}
+    preset = {"PRESET": "proposalcontrast", **rest, "VIEW_AUG": {"DROPOUT": 0.1, "MAX_POINTS": 20000}}
+    assert views.TrailViewsConfig.from_cfg(preset) == explicit
 
 
 @pytest.mark.parametrize("cfg_name", ["second_tiny_kitti.yaml", "second_kitti.yaml"])

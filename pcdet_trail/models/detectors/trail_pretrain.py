@@ -216,7 +216,7 @@ class TrailPretrain(PretrainTemplate):
 
     def _build_trail_modules(self, channels: int) -> None:
         cfg = self.trail_cfg
-        self.trail_embed = TrailEmbed(cfg.embed, cfg.resize[1], cfg.embed_channels)
+        self.trail_embed = TrailEmbed(cfg.embed if cfg.use_trail else "none", cfg.resize[1], cfg.embed_channels)
         in_channels = channels + (self.trail_embed.out_channels if cfg.use_trail else 0)
         d_model = int(cfg.mae.get("D_MODEL") or in_channels)  # default: P* enters the MAE as it is
         self.trail_input = nn.Identity() if in_channels == d_model else nn.Linear(in_channels, d_model)
