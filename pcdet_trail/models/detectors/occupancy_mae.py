@@ -16,8 +16,6 @@ BACKBONE_2D trains the 3D backbone alone; with them they are built and exported 
 """
 from __future__ import annotations
 
-import torch
-
 from pcdet_trail.peers.occupancy_mae import (MaskConfig, OccupancyDecoder, cells, occupancy_loss, occupancy_target,
                                              range_aware_keep, voxel_distances)
 from pcdet_trail.utils.errors import ConfigError

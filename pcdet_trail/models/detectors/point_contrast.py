@@ -13,7 +13,7 @@ L2-normalised -> hardest-contrastive loss, averaged over the scenes.
 """
 from __future__ import annotations
 
-from typing import Dict, List, Tuple
+from typing import List, Tuple
 
 import numpy as np
 import torch

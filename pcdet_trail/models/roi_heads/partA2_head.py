@@ -12,7 +12,7 @@ REG_FC -> `rcnn_reg`.
 from __future__ import annotations
 
 from functools import partial
-from typing import Sequence, Tuple
+from typing import Tuple
 
 import torch
 import torch.nn as nn
@@ -21,20 +21,9 @@ from pcdet_trail.models.backbones_3d.spconv_backbone import post_act_block
 from pcdet_trail.ops import spconv
 from pcdet_trail.ops.roiaware_pool3d import roiaware_pool3d_utils
 
-from .roi_head_template import RoIHeadTemplate
+from .roi_head_template import RoIHeadTemplate, shared_fc_layers
 
 _BN = partial(nn.BatchNorm1d, eps=1e-3, momentum=0.01)
-
-
-def shared_fc_layers(pre_channel: int, widths: Sequence[int], dp_ratio: float) -> Tuple[nn.Sequential, int]:
-    """[Conv1d(k=1, no bias) -> BN -> ReLU] per width, Dropout between them when DP_RATIO > 0."""
-    layers = []
-    for k, width in enumerate(widths):
-        layers += [nn.Conv1d(pre_channel, width, kernel_size=1, bias=False), nn.BatchNorm1d(width), nn.ReLU()]
-        pre_channel = width
-        if k != len(widths) - 1 and dp_ratio > 0:
-            layers.append(nn.Dropout(dp_ratio))
-    return nn.Sequential(*layers), pre_channel
 
 
 def subm_stack(c_in: int, c_out: int, keys: Tuple[str, str]) -> spconv.SparseSequential:
@@ -74,19 +63,6 @@ class PartA2FCHead(RoIHeadTemplate):
         self.roiaware_pool3d_layer = roiaware_pool3d_utils.RoIAwarePool3d(
             out_size=pool_cfg.POOL_SIZE, max_pts_each_voxel=pool_cfg.MAX_POINTS_PER_VOXEL)
         self.init_weights(weight_init='xavier')
-
-    def init_weights(self, weight_init: str = 'xavier') -> None:
-        """Conv1d/Conv2d weights by `weight_init`, zero biases, last reg layer N(0, 0.001); sparse convs keep theirs."""
-        init_funcs = {'kaiming': nn.init.kaiming_normal_, 'xavier': nn.init.xavier_normal_,
-                      'normal': lambda w: nn.init.normal_(w, mean=0, std=0.001)}
-        if weight_init not in init_funcs:
-            raise ValueError(f"weight_init must be one of {', '.join(init_funcs)}, got {weight_init!r}")
-        for m in self.modules():
-            if isinstance(m, (nn.Conv1d, nn.Conv2d)):
-                init_funcs[weight_init](m.weight)
-                if m.bias is not None:
-                    nn.init.constant_(m.bias, 0)
-        nn.init.normal_(self.reg_layers[-1].weight, mean=0, std=0.001)
 
     # ------------------------------------------------------------------------------------------- pooling
     def part_features(self, batch_dict: dict) -> torch.Tensor:

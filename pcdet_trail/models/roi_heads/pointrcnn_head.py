@@ -83,19 +83,6 @@ class PointRCNNHead(RoIHeadTemplate):
             channel_in = mlps[-1]
         return channel_in
 
-    def init_weights(self, weight_init: str = 'xavier') -> None:
-        """Conv1d/Conv2d weights by `weight_init`, biases 0; the last regression layer N(0, 0.001)."""
-        init_funcs = {'kaiming': nn.init.kaiming_normal_, 'xavier': nn.init.xavier_normal_,
-                      'normal': lambda w: nn.init.normal_(w, mean=0, std=0.001)}
-        if weight_init not in init_funcs:
-            raise ValueError(f"weight_init must be one of {sorted(init_funcs)}, got {weight_init!r}")
-        for m in self.modules():
-            if isinstance(m, (nn.Conv2d, nn.Conv1d)):
-                init_funcs[weight_init](m.weight)
-                if m.bias is not None:
-                    nn.init.constant_(m.bias, 0)
-        nn.init.normal_(self.reg_layers[-1].weight, mean=0, std=0.001)
-
     def roipool3d_gpu(self, batch_dict: dict) -> torch.Tensor:
         """rois (B, M, 7), point_coords (N, 4), point_features (N, C), point_cls_scores (N,)
         -> pooled features (B * M, NUM_SAMPLED_POINTS, 5 + C) in the RoI frames (runs on any device)."""

@@ -14,13 +14,12 @@ from __future__ import annotations
 from typing import Tuple
 
 import torch
-import torch.nn as nn
 
 from pcdet_trail.ops.pointnet2 import shared_mlp as mlp_rows
 from pcdet_trail.ops.pointnet2.pointnet2_stack import pointnet2_modules as stack_modules
 from pcdet_trail.utils import common_utils
 
-from .roi_head_template import RoIHeadTemplate
+from .roi_head_template import RoIHeadTemplate, shared_fc_layers
 
 
 def dense_grid_points(rois: torch.Tensor, grid_size: int) -> torch.Tensor:
@@ -50,37 +49,13 @@ class PVRCNNHead(RoIHeadTemplate):
         self.roi_grid_pool_layer, num_c_out = stack_modules.build_local_aggregation_module(
             input_channels=input_channels, config=pool_cfg)
         pre_channel = pool_cfg.GRID_SIZE ** 3 * num_c_out
-        self.shared_fc_layer, pre_channel = self._shared_fc(pre_channel, model_cfg.SHARED_FC, model_cfg.DP_RATIO)
+        self.shared_fc_layer, pre_channel = shared_fc_layers(pre_channel, model_cfg.SHARED_FC, model_cfg.DP_RATIO)
         self.cls_layers = self.make_fc_layers(input_channels=pre_channel, output_channels=self.num_class,
                                               fc_list=model_cfg.CLS_FC)
         self.reg_layers = self.make_fc_layers(input_channels=pre_channel,
                                               output_channels=self.box_coder.code_size * self.num_class,
                                               fc_list=model_cfg.REG_FC)
         self.init_weights(weight_init='xavier')
-
-    @staticmethod
-    def _shared_fc(pre_channel: int, widths, dp_ratio: float) -> Tuple[nn.Sequential, int]:
-        """[Conv1d(k=1, no bias) -> BN -> ReLU] per width, Dropout between them when DP_RATIO > 0."""
-        layers = []
-        for k, width in enumerate(widths):
-            layers += [nn.Conv1d(pre_channel, width, kernel_size=1, bias=False), nn.BatchNorm1d(width), nn.ReLU()]
-            pre_channel = width
-            if k != len(widths) - 1 and dp_ratio > 0:
-                layers.append(nn.Dropout(dp_ratio))
-        return nn.Sequential(*layers), pre_channel
-
-    def init_weights(self, weight_init: str = 'xavier') -> None:
-        """Conv weights by `weight_init` (also those of the pooling layer), zero biases, last reg layer N(0, 0.001)."""
-        init_funcs = {'kaiming': nn.init.kaiming_normal_, 'xavier': nn.init.xavier_normal_,
-                      'normal': lambda w: nn.init.normal_(w, mean=0, std=0.001)}
-        if weight_init not in init_funcs:
-            raise ValueError(f"weight_init must be one of {', '.join(init_funcs)}, got {weight_init!r}")
-        for m in self.modules():
-            if isinstance(m, (nn.Conv1d, nn.Conv2d)):
-                init_funcs[weight_init](m.weight)
-                if m.bias is not None:
-                    nn.init.constant_(m.bias, 0)
-        nn.init.normal_(self.reg_layers[-1].weight, mean=0, std=0.001)
 
     # ------------------------------------------------------------------------------------------- pooling
     @staticmethod

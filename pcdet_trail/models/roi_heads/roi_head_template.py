@@ -52,6 +52,18 @@ def flip_heading_to_half_pi(heading: torch.Tensor) -> torch.Tensor:
     return torch.clamp(heading, min=-np.pi / 2, max=np.pi / 2)
 
 
+def shared_fc_layers(pre_channel: int, widths: Sequence[int], dp_ratio: float) -> Tuple[nn.Sequential, int]:
+    """[Conv1d(k=1, no bias) -> BN -> ReLU] per width, Dropout between them when DP_RATIO > 0 (OpenPCDet's
+    `shared_fc_layer` of the RoI heads) -> (layers, output channels)."""
+    layers = []
+    for k, width in enumerate(widths):
+        layers += [nn.Conv1d(pre_channel, width, kernel_size=1, bias=False), nn.BatchNorm1d(width), nn.ReLU()]
+        pre_channel = width
+        if k != len(widths) - 1 and dp_ratio > 0:
+            layers.append(nn.Dropout(dp_ratio))
+    return nn.Sequential(*layers), pre_channel
+
+
 class RoIHeadTemplate(nn.Module):
     """Base of the RoI heads; a subclass builds its pooling and FC layers and fills `forward_ret_dict`
     (targets + `rcnn_cls` (BN, 1 or K), `rcnn_reg` (BN, code_size)) in training."""
@@ -71,6 +83,20 @@ class RoIHeadTemplate(nn.Module):
     def build_losses(self, losses_cfg) -> None:
         self.add_module('reg_loss_func',
                         loss_utils.WeightedSmoothL1Loss(code_weights=losses_cfg.LOSS_WEIGHTS['code_weights']))
+
+    def init_weights(self, weight_init: str = 'xavier') -> None:
+        """Conv1d / Conv2d weights by `weight_init` (kaiming / xavier / normal), zero biases, the last regression layer
+        N(0, 0.001) (OpenPCDet's PartA2FCHead / PointRCNNHead / PVRCNNHead `init_weights`)."""
+        init_funcs = {'kaiming': nn.init.kaiming_normal_, 'xavier': nn.init.xavier_normal_,
+                      'normal': lambda w: nn.init.normal_(w, mean=0, std=0.001)}
+        if weight_init not in init_funcs:
+            raise ValueError(f"weight_init must be one of {', '.join(init_funcs)}, got {weight_init!r}")
+        for m in self.modules():
+            if isinstance(m, (nn.Conv1d, nn.Conv2d)):
+                init_funcs[weight_init](m.weight)
+                if m.bias is not None:
+                    nn.init.constant_(m.bias, 0)
+        nn.init.normal_(self.reg_layers[-1].weight, mean=0, std=0.001)
 
     def make_fc_layers(self, input_channels: int, output_channels: int, fc_list: Sequence[int]) -> nn.Sequential:
         """[Conv1d(k=1, no bias) -> BN -> ReLU (-> Dropout after the first when DP_RATIO >= 0)] * len(fc_list)
