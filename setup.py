@@ -31,9 +31,10 @@ setup(
         "protobuf>=3.20",  # Waymo's raw segment files (pcdet_trail/datasets/waymo/raw/protos.py)
     ],
     # numba is an accelerator, not a requirement: without it the CPU ops run their torch paths
-    # (same results, slower; see pcdet_trail/ops/_numba.py). scripts/setup_env.sh installs it when it can.
+    # (same results, slower; see pcdet_trail/ops/_numba.py); google-crc32c checks raw Waymo records in C (without it:
+    # numpy, pcdet_trail/datasets/waymo/raw/crc32c.py). scripts/setup_env.sh installs both when it can.
     extras_require={
-        "fast": ["numba>=0.57"],
+        "fast": ["numba>=0.57", "google-crc32c>=1.5"],
         "test": ["pytest>=7", "shapely>=2.0"],
         # TensorBoard event files for the training scalars (without it: tensorboard/scalars.jsonl)
         "tensorboard": ["tensorboard>=2.10"],

@@ -7,7 +7,8 @@ range images, both returns, calibrations, the TOP lidar's per-pixel pose, laser 
 the width of Waymo's TOP range image (64 x 2650), so a frame is as large as a real one.
 
 Rows, each at one thread (`OMP_NUM_THREADS=1`, one segment at a time, as one `--workers` process does):
-* ours: `pcdet_trail.datasets.waymo.raw.convert.convert_raw_data` (protobuf + numpy);
+* ours: `pcdet_trail.datasets.waymo.raw.convert.convert_raw_data` (protobuf + numpy), once with the records'
+  CRC-32C in numpy and once with google-crc32c (the default when installed: `pcdet_trail/datasets/waymo/raw/crc32c.py`);
 * OpenPCDet: its `pcdet/datasets/waymo/waymo_utils.py::process_single_sequence` run unchanged under TensorFlow
   with waymo-open-dataset's `frame_utils` / `range_image_utils` / `transform_utils` (also unchanged) on the same
   files, in the same run, timed inside the child after TensorFlow's import. It runs when three variables are
@@ -98,12 +99,20 @@ def run_openpcdet(raw: Path, out: Path, work: Path, paths: Dict[str, str]) -> Di
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def run_ours(raw: Path, out: Path) -> Dict[str, float]:
-    """Our converter on every segment of `raw`, in this process (started at one thread)."""
+def run_ours(raw: Path, out: Path, numpy_crc: bool = False) -> Dict[str, float]:
+    """Our converter on every segment of `raw`, in this process (started at one thread); `numpy_crc`: with the
+    record checksums in numpy instead of google-crc32c."""
+    from pcdet_trail.datasets.waymo.raw import crc32c
+
     names = sorted(p.stem for p in raw.glob("*.tfrecord"))
-    wall, cpu = time.perf_counter(), time.process_time()
-    convert.convert_raw_data(raw, out, names, progress=False)
-    wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    saved = crc32c._GOOGLE_VALUE
+    crc32c._GOOGLE_VALUE = None if numpy_crc else saved
+    try:
+        wall, cpu = time.perf_counter(), time.process_time()
+        convert.convert_raw_data(raw, out, names, progress=False)
+        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    finally:
+        crc32c._GOOGLE_VALUE = saved
     frames = sum(len(list((out / n).glob("*.npy"))) for n in names)
     return {"frames": frames, "wall_s": wall, "cpu_s": cpu}
 
@@ -153,9 +162,12 @@ def main(argv=None) -> int:
                                            frames_per_sequence=args.frames, azimuth_steps=args.azimuth_steps,
                                            log=lambda *_: None)
         raw = data / "raw_data"
-        for folder in ("ours", "openpcdet", "oracle"):
+        for folder in ("ours", "ours_numpy_crc", "openpcdet", "oracle"):
             shutil.rmtree(work / folder, ignore_errors=True)
-        ours = run_ours(raw, work / "ours")
+        from pcdet_trail.datasets.waymo.raw import crc32c
+
+        ours_numpy = run_ours(raw, work / "ours_numpy_crc", numpy_crc=True)
+        ours = run_ours(raw, work / "ours") if crc32c.BACKEND != "numpy" else None
         paths, theirs, why = oracle_paths(), None, "set " + ", ".join(ORACLE_ENV)
         if paths is not None:
             theirs = run_openpcdet(raw, work / "openpcdet", work / "oracle", paths)
@@ -166,13 +178,20 @@ def main(argv=None) -> int:
             print(compare_outputs(work / "ours", work / "openpcdet"))
         print("\n| converter | frames | frames / s / core (CPU time) | frames / s (wall) | CPU ms / frame |")
         print("|---|---:|---:|---:|---:|")
-        print(_row("ours (protobuf + numpy)", ours))
+        print(_row("ours, CRC-32C in numpy", ours_numpy))
+        print(_row("ours, CRC-32C by google-crc32c (the default when installed)", ours,
+                   "google-crc32c is not installed (the [fast] extra)"))
         print(_row("OpenPCDet waymo_utils + TensorFlow", theirs, why))
+        best = ours or ours_numpy
+        if ours is not None:
+            ratio = (ours["frames"] / ours["cpu_s"]) / (ours_numpy["frames"] / ours_numpy["cpu_s"])
+            print(f"\ngoogle-crc32c / numpy CRC-32C, frames per core-second: {ratio:.2f}x")
         if theirs is not None:
-            ratio = (ours["frames"] / ours["cpu_s"]) / (theirs["frames"] / theirs["cpu_s"])
-            print(f"\nours / OpenPCDet, frames per core-second: {ratio:.2f}x")
+            ratio = (best["frames"] / best["cpu_s"]) / (theirs["frames"] / theirs["cpu_s"])
+            print(f"ours / OpenPCDet, frames per core-second: {ratio:.2f}x")
         if args.json:
-            Path(args.json).write_text(json.dumps({"ours": ours, "openpcdet": theirs}, indent=1))
+            Path(args.json).write_text(json.dumps({"ours": ours, "ours_numpy_crc": ours_numpy, "openpcdet": theirs},
+                                                  indent=1))
     finally:
         if not args.out:
             shutil.rmtree(work, ignore_errors=True)

@@ -43,6 +43,9 @@ fi
 # numba: optional accelerator of the CPU ops (often months behind new Python releases).
 "$PY" -c "import numba" >/dev/null 2>&1 || "${PIP[@]}" "numba>=0.57" \
   || echo "[setup_env] numba unavailable for Python ${PY_VERSION}: CPU ops will run their (slower) torch paths"
+# google-crc32c: the C CRC-32C of raw Waymo records (fallback: numpy)
+"$PY" -c "import google_crc32c" >/dev/null 2>&1 || "${PIP[@]}" "google-crc32c>=1.5" \
+  || echo "[setup_env] google-crc32c unavailable: raw Waymo records are checked by the numpy CRC-32C"
 
 if [[ "${1:-}" == "--test" ]]; then
   "$PY" -c "import pytest, shapely" >/dev/null 2>&1 || "${PIP[@]}" "pytest>=7" "shapely>=2.0"

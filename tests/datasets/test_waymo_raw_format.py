@@ -14,20 +14,31 @@ TF_RECORDS = bytes.fromhex("0b000000000000008615f50468656c6c6f207761796d6f5b320c
                            "000000000000000029039807d8ea82a2")
 
 
-def test_crc32c_known_vectors():
-    assert crc32c.crc32c(b"123456789") == 0xE3069283
-    assert crc32c.crc32c(b"") == 0
+@pytest.mark.parametrize("fn", [crc32c.crc32c, crc32c.numpy_crc32c], ids=["crc32c", "numpy"])
+def test_crc32c_known_vectors(fn):
+    assert fn(b"123456789") == 0xE3069283
+    assert fn(b"") == 0
     # RFC 3720 (iSCSI) appendix B.4
-    assert crc32c.crc32c(bytes(32)) == 0x8A9136AA
-    assert crc32c.crc32c(b"\xff" * 32) == 0x62A8AB43
-    assert crc32c.crc32c(bytes(range(32))) == 0x46DD794E
-    assert crc32c.crc32c(bytes(range(31, -1, -1))) == 0x113FDB5C
+    assert fn(bytes(32)) == 0x8A9136AA
+    assert fn(b"\xff" * 32) == 0x62A8AB43
+    assert fn(bytes(range(32))) == 0x46DD794E
+    assert fn(bytes(range(31, -1, -1))) == 0x113FDB5C
 
 
 @pytest.mark.parametrize("size", [4096, 4097, 65537, 1_000_003])
 def test_crc32c_lanes_equal_the_byte_loop(size):
     data = np.random.default_rng(size).integers(0, 256, size, dtype=np.uint8).tobytes()
-    assert crc32c.crc32c(data) == crc32c._raw_loop(data, 0xFFFFFFFF) ^ 0xFFFFFFFF
+    assert crc32c.numpy_crc32c(data) == crc32c._raw_loop(data, 0xFFFFFFFF) ^ 0xFFFFFFFF
+
+
+def test_google_crc32c_backend_equals_the_numpy_path():
+    """The C library (the `[fast]` extra, installed by scripts/setup_env.sh) is the backend when present, and gives
+    the numpy path's values, on short and multi-megabyte inputs."""
+    pytest.importorskip("google_crc32c", reason="google-crc32c is not installed (scripts/setup_env.sh installs it)")
+    assert crc32c.BACKEND == "google-crc32c"
+    for size in (0, 1, 4095, 70_001, 3_000_017):
+        data = np.random.default_rng(size).integers(0, 256, size, dtype=np.uint8).tobytes()
+        assert crc32c.crc32c(data) == crc32c.numpy_crc32c(data), size
 
 
 def test_tfrecord_framing_equals_tensorflow(tmp_path):

@@ -1,13 +1,16 @@
-"""CRC-32C (Castagnoli, reflected polynomial 0x82F63B78) and TFRecord's masked form, table-driven in numpy.
+"""CRC-32C (Castagnoli, reflected polynomial 0x82F63B78) and TFRecord's masked form.
 
 A TFRecord frame stores `masked_crc32c` of its length field and of its payload (TensorFlow's
-`tensorflow/core/lib/hash/crc32c.h`: rotate right by 15, add 0xA282EAD8). Payloads of Waymo frames are
-megabytes, so long inputs run as many interleaved lanes: the input is split into equal chunks, one table step
-advances every chunk's register at once, and the chunk CRCs are joined with the "append n zero bytes" operator
+`tensorflow/core/lib/hash/crc32c.h`: rotate right by 15, add 0xA282EAD8). `crc32c` runs Google's C library through
+its wrapper `google-crc32c` (the `[fast]` extra; hardware CRC instructions where the CPU has them) when it is
+installed with its C extension, else `numpy_crc32c` (`BACKEND` says which). The numpy path: payloads of Waymo
+frames are megabytes, so long inputs run as many interleaved lanes: the input is split into equal chunks, one table
+step advances every chunk's register at once, and the chunk CRCs are joined with the "append n zero bytes" operator
 (a 32x32 bit matrix, as zlib's crc32_combine). Short inputs take the plain byte loop.
 """
 from __future__ import annotations
 
+import os
 from typing import List
 
 import numpy as np
@@ -87,8 +90,31 @@ def _raw_lanes(data: bytes) -> int:
     return int(regs[0])
 
 
+def _google_value():
+    """google_crc32c.value when the wrapper is installed with its C extension (its pure-python fallback is slower
+    than the numpy lanes), else None."""
+    if os.environ.get("PCDET_TRAIL_NO_GOOGLE_CRC32C"):
+        return None
+    try:
+        import google_crc32c
+    except ImportError:
+        return None
+    return google_crc32c.value if getattr(google_crc32c, "implementation", "") == "c" else None
+
+
+_GOOGLE_VALUE = _google_value()
+BACKEND = "google-crc32c" if _GOOGLE_VALUE is not None else "numpy"
+
+
 def crc32c(data: bytes) -> int:
-    """CRC-32C of `data` (e.g. crc32c(b"123456789") == 0xE3069283)."""
+    """CRC-32C of `data` (e.g. crc32c(b"123456789") == 0xE3069283), by `BACKEND`."""
+    if _GOOGLE_VALUE is not None:
+        return int(_GOOGLE_VALUE(bytes(data)))
+    return numpy_crc32c(data)
+
+
+def numpy_crc32c(data: bytes) -> int:
+    """CRC-32C of `data` in numpy (the fallback of `crc32c`)."""
     data = bytes(data)
     if len(data) < _LANE_MIN_BYTES:
         return _raw_loop(data, 0xFFFFFFFF) ^ 0xFFFFFFFF
