@@ -189,7 +189,7 @@ def _verdict_line(v: Optional[Dict]) -> str:
 
 def _health_cells(v: Optional[Dict]) -> str:
     if v is None:
-        return "— | — | — | — | — | — |"
+        return "— | — | — | — | — |"
     return (f"{v['final_ipd_acc']:.1f} | {v['geometry_gap']:.1f} | {v['features_gap']:.1f} | "
             f"{v['early_max_ipd_acc']:.1f} | {'passed' if v['passed'] else 'failed'} |")
 

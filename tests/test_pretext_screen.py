@@ -1,0 +1,33 @@
+"""benchmarks/pretext_screen.py --report: rows from the result files alone, today's health criteria re-checked on the
+stored measures (a TraIL-only solution fails), a peer method's row without TraIL health."""
+import json
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from benchmarks import pretext_screen  # noqa: E402
+
+
+def _record(name, measures, verdict):
+    probe = {"Car_ap": 0.5, "Pedestrian_ap": 0.1, "heading_r2": 0.0, "offset_r2": 0.4}
+    return {"setting": name, "steps": 200, "health": {"verdict": verdict, "measures": measures}, "probe": probe,
+            "probe_random_init": {"Car_ap": 0.36}, "probe_supervised": {"Car_ap": 0.86}, "wall_s": 300.0}
+
+
+def test_report_rechecks_health_and_lists_peers(tmp_path):
+    geometry_only = [{"step": s, "ipd_acc": 95.0, "ipd_acc_geometry_permuted": 1.0, "ipd_acc_features_permuted": 94.0}
+                     for s in range(120, 201, 20)] + [{"step": 20, "ipd_acc": 10.0, "ipd_acc_geometry_permuted": 1.0,
+                                                       "ipd_acc_features_permuted": 9.0}]
+    stale = {"passed": True, "final_ipd_acc": 95.0, "geometry_gap": 94.0, "features_gap": 1.0,
+             "early_max_ipd_acc": 10.0}  # the verdict written before `backbone_used` existed
+    (tmp_path / "shared_i200.json").write_text(json.dumps(_record("shared", geometry_only, stale)))
+    (tmp_path / "pointcontrast_i200.json").write_text(json.dumps(_record("pointcontrast", [], None)))
+    table = pretext_screen.report(tmp_path).splitlines()
+    header_cells = table[0].count("|")
+    rows = {line.split("|")[1].strip(): line for line in table[2:]}
+    assert " failed " in rows["shared"] and " passed " not in rows["shared"]
+    assert rows["pointcontrast"].count("—") == 5 and all(line.count("|") == header_cells for line in table)
+    assert set(pretext_screen.PEER_CFGS) <= set(pretext_screen.SETTINGS)
+    assert all((REPO / cfg).is_file() for cfg in pretext_screen.PEER_CFGS.values())
