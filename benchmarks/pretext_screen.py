@@ -80,6 +80,9 @@ SETTINGS: Dict[str, List[str]] = {
     "paper_scene_shared_bn": [*PAPER_VIEWS, "MODEL.TRAIL.DESCRIPTOR.BALL_SCALE", "scene",
                               "MODEL.TRAIL.DESCRIPTOR.POINT_SET", "shared", "MODEL.TRAIL.DESCRIPTOR.EMBED", "bn"],
     "pc_scene_bn": [*PC_VIEWS, "MODEL.TRAIL.DESCRIPTOR.BALL_SCALE", "scene", "MODEL.TRAIL.DESCRIPTOR.EMBED", "bn"],
+    # the same descriptor with views that keep heading (pc_scene_bn's any yaw + flips erased the box axis: probe
+    # axis R² -0.38 at 400 steps, BENCHMARKS.md)
+    "mild_scene_bn": [*MILD_VIEWS, "MODEL.TRAIL.DESCRIPTOR.BALL_SCALE", "scene", "MODEL.TRAIL.DESCRIPTOR.EMBED", "bn"],
 }
 # the peer methods (issue 35), each its own shipped cfg as the campaign's init uses it (no TraIL health: the probe only)
 PEER_CFGS = {"pointcontrast": "cfgs/peer_models/second_tiny_pointcontrast_kitti.yaml",
