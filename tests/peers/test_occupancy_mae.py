@@ -13,7 +13,7 @@ from pcdet_trail.datasets.dataset import ROOT_DIR
 from pcdet_trail.models import build_network, load_data_to_device
 from pcdet_trail.peers import occupancy_mae as occ
 from pcdet_trail.utils.errors import ConfigError
-from peer_helpers import make_dataset, unlabelled_kitti  # noqa: F401 (fixture)
+from peer_helpers import make_dataset, train_steps, transfer_report_into_second, unlabelled_kitti  # noqa: F401
 
 CFG = ROOT_DIR / "cfgs" / "peer_models" / "second_tiny_occupancy_mae_kitti.yaml"
 
@@ -83,30 +83,15 @@ def test_masked_voxels_leave_the_input_and_are_predicted(unlabelled_kitti):
 
 
 def test_pretraining_steps_lower_the_loss_and_the_backbone_loads_into_second(unlabelled_kitti, tmp_path):
-    from pcdet_trail.trail.transfer import adapt_pretrained_state
-
     cfg = cfg_from_yaml_file(CFG, EasyDict())
     cfg.MODEL.OCCUPANCY_MAE.TARGET_STRIDE = 2
     dataset, loader = make_dataset(cfg, unlabelled_kitti)
     torch.manual_seed(0)
     np.random.seed(0)
     model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), dataset)
-    batch = next(iter(loader))
-    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
-    losses = []
-    model.train()
-    for _ in range(4):
-        ret, tb_dict, _ = model(load_data_to_device(copy.deepcopy(batch), "cpu"))
-        optimizer.zero_grad()
-        ret["loss"].backward()
-        optimizer.step()
-        losses.append(ret["loss"].item())
+    losses, tb_dict = train_steps(model, next(iter(loader)), 4, 3e-3)
     assert losses[-1] < losses[0] and {"occ_recall_masked", "occ_empty_acc"} <= set(tb_dict)
-    detector_cfg = cfg_from_yaml_file(ROOT_DIR / "cfgs" / "kitti_models" / "second_tiny.yaml", EasyDict())
-    detector = build_network(detector_cfg.MODEL, 3, dataset)
-    _, report = adapt_pretrained_state(model.state_dict(), detector.state_dict())
-    backbone = [k for k in detector.state_dict() if k.startswith("backbone_3d.")]
-    assert set(backbone) <= set(report["taken"]) and not report["shape_mismatch"]
+    report = transfer_report_into_second(model, dataset, ("backbone_3d",))
     assert all(k.startswith("occupancy_decoder.") for k in report["not_in_model"])
 
 

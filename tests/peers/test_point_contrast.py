@@ -11,10 +11,10 @@ from easydict import EasyDict
 
 from pcdet_trail.config import cfg_from_yaml_file
 from pcdet_trail.datasets.dataset import ROOT_DIR
-from pcdet_trail.models import build_network, load_data_to_device
+from pcdet_trail.models import build_network
 from pcdet_trail.peers import point_contrast as pc
 from pcdet_trail.utils.errors import ConfigError
-from peer_helpers import make_dataset, unlabelled_kitti  # noqa: F401 (fixture)
+from peer_helpers import make_dataset, train_steps, transfer_report_into_second, unlabelled_kitti  # noqa: F401
 
 CFG = ROOT_DIR / "cfgs" / "peer_models" / "second_tiny_pointcontrast_kitti.yaml"
 
@@ -69,30 +69,15 @@ def test_sample_rows_draws_without_replacement():
 
 
 def test_pretraining_steps_lower_the_loss_and_the_backbone_loads_into_second(unlabelled_kitti):
-    from pcdet_trail.trail.transfer import adapt_pretrained_state
-
     cfg = cfg_from_yaml_file(CFG, EasyDict())
     cfg.MODEL.POINT_CONTRAST.NUM_POS = 256
     dataset, loader = make_dataset(cfg, unlabelled_kitti, batch_size=1)
     torch.manual_seed(0)
     np.random.seed(0)
     model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), dataset)
-    batch = next(iter(loader))
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
-    losses = []
-    model.train()
-    for _ in range(4):
-        ret, tb_dict, _ = model(load_data_to_device(copy.deepcopy(batch), "cpu"))
-        optimizer.zero_grad()
-        ret["loss"].backward()
-        optimizer.step()
-        losses.append(ret["loss"].item())
+    losses, tb_dict = train_steps(model, next(iter(loader)), 4, 1e-3)
     assert losses[-1] < losses[0] and {"pc_match_acc", "health_emb_std", "health_rank"} <= set(tb_dict)
-    detector_cfg = cfg_from_yaml_file(ROOT_DIR / "cfgs" / "kitti_models" / "second_tiny.yaml", EasyDict())
-    detector = build_network(detector_cfg.MODEL, 3, dataset)
-    _, report = adapt_pretrained_state(model.state_dict(), detector.state_dict())
-    backbone = [k for k in detector.state_dict() if k.startswith(("backbone_3d.", "backbone_2d."))]
-    assert set(backbone) <= set(report["taken"]) and not report["shape_mismatch"]
+    report = transfer_report_into_second(model, dataset, ("backbone_3d", "backbone_2d"))
     assert {k.split(".")[0] for k in report["not_in_model"]} == {"point_contrast_head"}
 
 

@@ -33,10 +33,7 @@ class DepthContrastPretrain(PretrainTemplate):
 
     def __init__(self, model_cfg, num_class: int, dataset):
         super().__init__(model_cfg=model_cfg, num_class=num_class, dataset=dataset)
-        block = dict(model_cfg.get("DEPTH_CONTRAST", None) or {})
-        unknown = sorted(set(block) - _KEYS)
-        if unknown:
-            raise ConfigError(f"MODEL.DEPTH_CONTRAST: unknown key(s) {unknown}; known: {', '.join(sorted(_KEYS))}")
+        block = self.pretext_block(model_cfg, "DEPTH_CONTRAST", _KEYS)
         self.temperature = float(block.get("TEMPERATURE", 0.1))
         self.momentum = float(block.get("MOMENTUM", 0.999))
         self.symmetric = bool(block.get("SYMMETRIC", False))

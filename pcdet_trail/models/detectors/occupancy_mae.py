@@ -30,10 +30,7 @@ class OccupancyMAEPretrain(PretrainTemplate):
 
     def __init__(self, model_cfg, num_class: int, dataset):
         super().__init__(model_cfg=model_cfg, num_class=num_class, dataset=dataset)
-        block = dict(model_cfg.get("OCCUPANCY_MAE", None) or {})
-        unknown = sorted(set(block) - _KEYS)
-        if unknown:
-            raise ConfigError(f"MODEL.OCCUPANCY_MAE: unknown key(s) {unknown}; known: {', '.join(sorted(_KEYS))}")
+        block = self.pretext_block(model_cfg, "OCCUPANCY_MAE", _KEYS)
         if self.backbone_3d is None or not hasattr(self.backbone_3d, "sparse_shape"):
             raise ConfigError("MODEL.BACKBONE_3D: OccupancyMAEPretrain needs a sparse voxel backbone (e.g. "
                               "VoxelBackBone8x) whose encoded_spconv_tensor it decodes")

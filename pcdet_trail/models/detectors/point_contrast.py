@@ -47,10 +47,7 @@ class PointContrastPretrain(PretrainTemplate):
 
     def __init__(self, model_cfg, num_class: int, dataset):
         super().__init__(model_cfg=model_cfg, num_class=num_class, dataset=dataset)
-        block = dict(model_cfg.get("POINT_CONTRAST", None) or {})
-        unknown = sorted(set(block) - _KEYS)
-        if unknown:
-            raise ConfigError(f"MODEL.POINT_CONTRAST: unknown key(s) {unknown}; known: {', '.join(sorted(_KEYS))}")
+        block = self.pretext_block(model_cfg, "POINT_CONTRAST", _KEYS)
         self.num_pos, self.num_negatives = int(block.get("NUM_POS", 1024)), int(block.get("NUM_NEGATIVES", 256))
         self.pos_margin, self.neg_margin = float(block.get("POS_MARGIN", 0.1)), float(block.get("NEG_MARGIN", 1.4))
         if min(self.num_pos, self.num_negatives) < 1 or self.pos_margin < 0 or self.neg_margin <= 0:

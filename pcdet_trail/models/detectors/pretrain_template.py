@@ -36,6 +36,15 @@ class PretrainTemplate(Detector3DTemplate):
         self.uses_bev = self.backbone_2d is not None or self.map_to_bev_module is not None
         self._generator = None
 
+    @staticmethod
+    def pretext_block(model_cfg, name: str, known: set) -> dict:
+        """`MODEL.<name>` as a dict (empty when absent); an unknown key is a one-line ConfigError."""
+        block = dict(model_cfg.get(name, None) or {})
+        unknown = sorted(set(block) - set(known))
+        if unknown:
+            raise ConfigError(f"MODEL.{name}: unknown key(s) {unknown}; known: {', '.join(sorted(known))}")
+        return block
+
     def pretext_generator(self) -> torch.Generator:
         """The CPU generator of the pretext's own draws (masks, samples), seeded once from torch's global seed
         (`scripts/train.py --seed`) on first use, so a run is repeatable and the draws do not move torch's stream."""
