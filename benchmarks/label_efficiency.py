@@ -99,6 +99,10 @@ VARIANTS: Dict[str, Optional[List[str]]] = {
     "trail_ball256": ["MODEL.TRAIL.NEIGHBOUR_POOL", "16384", "MODEL.TRAIL.DESCRIPTOR.POINTS", "pool",
                       "MODEL.TRAIL.DESCRIPTOR.NSAMPLE", "256"],
     "trail_slots": ["MODEL.TRAIL.DESCRIPTOR.POINTS", "slots"],
+    # the shipped tiny cfg of 2026-12-24 afternoon: ProposalContrast's per-view flips and any yaw (its campaign rows,
+    # protocol v2, were measured under the name `trail` and moved here when the cfg changed to heading-keeping views)
+    "trail_pc_views": ["DATA_CONFIG.TRAIL_VIEWS.VIEW_AUG.FLIP_X", "True", "DATA_CONFIG.TRAIL_VIEWS.VIEW_AUG.FLIP_Y",
+                       "True", "DATA_CONFIG.TRAIL_VIEWS.VIEW_AUG.ROT_RANGE", "-3.14159265,3.14159265"],
 }
 # Rough seconds per training step (batch 2) on 2 idle cores, for the time estimate printed before a run:
 # SECOND-tiny ~1 s (0.7 steps/s per job with --jobs 2); PointRCNN-tiny ~0.55 s (0.67-0.77 s per step per job at
@@ -122,12 +126,16 @@ PARALLEL_SPEEDUP = 1.5
 _SHIFT_ONLY = {"FLIP_X": False, "FLIP_Y": False, "ROT_RANGE": [0.0, 0.0], "SCALE_RANGE": [1.0, 1.0],
                "TRANSLATE_STD": [2.0, 2.0, 0.2]}
 VIEWS = {"paper": {"FLIP_X": True, "FLIP_Y": True, "ROT_RANGE": [-3.14159265, 3.14159265], "SCALE_RANGE": [0.5, 1.5]},
-         # ProposalContrast's released per-view flips / yaw / scale: the shipped second_tiny_kitti.yaml's since 2026-12-24
+         # ProposalContrast's released per-view flips / yaw / scale (the shipped second_tiny_kitti.yaml's on 2026-12-24
+         # afternoon, campaign init `trail_pc_views`)
          "proposalcontrast": {"FLIP_X": True, "FLIP_Y": True, "ROT_RANGE": [-3.14159265, 3.14159265],
                               "SCALE_RANGE": [0.8, 1.25], "TRANSLATE_STD": [0.0, 0.0, 0.0]},
          "translate": dict(_SHIFT_ONLY),
          "mild": {**_SHIFT_ONLY, "ROT_RANGE": [-0.39269908, 0.39269908], "SCALE_RANGE": [0.9, 1.1]},
-         "translate_drop": {**_SHIFT_ONLY, "DROPOUT": 0.5}}
+         "translate_drop": {**_SHIFT_ONLY, "DROPOUT": 0.5},
+         # yaw within +-pi/4 and x[0.8, 1.25], no flips, no shift: the shipped second_tiny_kitti.yaml's since 2026-12-24
+         "heading_kept": {"FLIP_X": False, "FLIP_Y": False, "ROT_RANGE": [-0.78539816, 0.78539816],
+                          "SCALE_RANGE": [0.8, 1.25], "TRANSLATE_STD": [0.0, 0.0, 0.0]}}
 VIEW_AUG_KEYS = ("FLIP_X", "FLIP_Y", "ROT_RANGE", "SCALE_RANGE", "TRANSLATE_STD")  # what --views replaces
 KITTI_SENSOR_HEIGHT = 1.73  # KITTI's Velodyne above the road (m); Waymo's vehicle frame has the road at z = 0
 UNLABELED_KITTI_SEED = 7  # --pretrain_data kitti: another simulator seed than the fine-tuning set (0)

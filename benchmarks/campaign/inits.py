@@ -10,10 +10,11 @@
   backbone's random init. It must sit at scratch within the noise.
 * `trail` / `proposalcontrast`: self-supervised pre-training (`TrailPretrain`, labels never read) of the shipped
   `PRETRAIN_CFG` on the same frames as the positive control, `protocol.pretrain_iters` steps of one scene (two
-  views) each, seed 0; `proposalcontrast` is the label-efficiency driver's variant of the same cfg (descriptor
-  off, ProposalContrast's encoder). Their folder is named by the sha256 of the final pre-training cfg
-  (`fingerprint`), so a changed shipped cfg makes a new init instead of reusing a stale one, and every result
-  file records the fingerprint its init was made with.
+  views) each, seed 0; `trail_pc_views` is the same cfg with ProposalContrast's per-view flips and any yaw (the
+  shipped cfg's views of 2026-12-24 afternoon, whose v2 rows moved there); `proposalcontrast` is the label-
+  efficiency driver's variant of the same cfg (descriptor off, ProposalContrast's encoder). Their folder is named by
+  the sha256 of the final pre-training cfg (`fingerprint`), so a changed shipped cfg makes a new init instead of
+  reusing a stale one, and every result file records the fingerprint its init was made with.
 * `pointcontrast` / `depthcontrast` / `occupancy_mae`: the peer methods (`pcdet_trail/peers/`), each its shipped
   CPU-size cfg (`PRETRAIN_CFGS`, `cfgs/peer_models/`) pre-trained exactly as `trail` (same frames, steps, batch,
   seed), fingerprinted the same way.
@@ -83,7 +84,7 @@ def pretrain_train_args(protocol: Protocol, init: str, data: Path, out_dir: Path
 
 
 # self-supervised init -> its pre-training cfg (the peers: issue 35's methods on the same backbone, frames and steps)
-PRETRAIN_CFGS = {"trail": PRETRAIN_CFG, "proposalcontrast": PRETRAIN_CFG,
+PRETRAIN_CFGS = {"trail": PRETRAIN_CFG, "trail_pc_views": PRETRAIN_CFG, "proposalcontrast": PRETRAIN_CFG,
                  "pointcontrast": "cfgs/peer_models/second_tiny_pointcontrast_kitti.yaml",
                  "depthcontrast": "cfgs/peer_models/second_tiny_depthcontrast_kitti.yaml",
                  "occupancy_mae": "cfgs/peer_models/second_tiny_occupancy_mae_kitti.yaml"}

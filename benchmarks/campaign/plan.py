@@ -19,8 +19,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Iterable, List, Sequence
 
-INITS = ("scratch", "supervised", "random_reseed", "trail", "proposalcontrast", "pointcontrast", "depthcontrast",
-         "occupancy_mae")
+INITS = ("scratch", "supervised", "random_reseed", "trail", "trail_pc_views", "proposalcontrast", "pointcontrast",
+         "depthcontrast", "occupancy_mae")
 CONTROL_INITS = ("scratch", "supervised", "random_reseed")
 
 

@@ -35,7 +35,8 @@ def present(records: Sequence[Dict]) -> List[str]:
 CLASSES = ("Car", "Pedestrian", "Cyclist")
 LABELS = {"scratch": "Scratch", "supervised": "Positive control: backbone trained with labels",
           "random_reseed": "Negative control: re-seeded random backbone",
-          "trail": "TraIL-Det", "proposalcontrast": "ProposalContrast", "pointcontrast": "PointContrast",
+          "trail": "TraIL-Det", "trail_pc_views": "TraIL-Det, ProposalContrast's views (flips, any yaw)",
+          "proposalcontrast": "ProposalContrast", "pointcontrast": "PointContrast",
           "depthcontrast": "DepthContrast", "occupancy_mae": "Occupancy-MAE"}
 
 

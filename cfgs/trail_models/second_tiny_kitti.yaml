@@ -1,10 +1,11 @@
 # TraIL-Det pre-training at CPU size (tests, quick experiments): the backbone of cfgs/kitti_models/second_tiny.yaml
 # (slim BEV backbone; same module names and shapes), its 0.1 m voxels (at most 16000 per view) over a +-25.6 m
-# square range, 128 proposals, a small MAE / D&S head, ProposalContrast's per-view flips / yaw / scale and the TraIL
-# in scene metres, standardised (the first setting whose pretext uses the TraIL, BENCHMARKS.md). This is the cfg of
-# the campaign's `trail` init and of the label-efficiency benchmark's in-domain pre-training (`--views paper`
-# keeps its per-view keys); the model zoo entry model_zoo/second_tiny_trail_sim_kitti.pth.xz was made from its
-# shift-only version of 2026-12-22 (`bash scripts/quickstart.sh` with QUICKSTART_PRETRAIN=1 runs this one).
+# square range, 128 proposals, a small MAE / D&S head, per-view yaw / scale that keep the boxes' axis (no flips,
+# +-pi/4, x[0.8, 1.25]) and the TraIL in scene metres, standardised (the pretext screen's `mild_scene_bn`: the
+# descriptor and the backbone both used, BENCHMARKS.md). This is the cfg of the campaign's `trail` init and of the
+# label-efficiency benchmark's in-domain pre-training with `--views heading_kept`; the model zoo entry
+# model_zoo/second_tiny_trail_sim_kitti.pth.xz was made from its shift-only version of 2026-12-22
+# (`bash scripts/quickstart.sh` with QUICKSTART_PRETRAIN=1 runs this one).
 # The checkpoint loads with `scripts/train.py --cfg_file cfgs/kitti_models/second_tiny.yaml --pretrained_model <ckpt>`.
 _BASE_CONFIG_: cfgs/trail_models/second_kitti.yaml
 
@@ -30,11 +31,12 @@ DATA_CONFIG:
           }
     TRAIL_VIEWS:
         SHARED_AUG: {FLIP_X: True, FLIP_Y: True, ROT_RANGE: [-0.3925, 0.3925], SCALE_RANGE: [0.95, 1.05]}
-        # per view (since 2026-12-24): ProposalContrast's released flips, any yaw and x[0.8, 1.25], dropout 0.1, the
-        # first setting of the pretext screen whose pretext uses both the TraIL and the backbone (BENCHMARKS.md,
-        # "Why the descriptor was unused"; with DESCRIPTOR BALL_SCALE scene + EMBED bn below). Until then: a shift
-        # only (TRANSLATE_STD [2.0, 2.0, 0.2], no flip / rotation / scaling), solved by the backbone alone
-        VIEW_AUG: {FLIP_X: True, FLIP_Y: True, ROT_RANGE: [-3.14159265, 3.14159265], SCALE_RANGE: [0.8, 1.25],
+        # per view (since 2026-12-24, evening): yaw within +-pi/4 and x[0.8, 1.25], no flips, dropout 0.1 (the screen's
+        # `mild_scene_bn`). ProposalContrast's released flips + any yaw (campaign init `trail_pc_views`, shipped here
+        # that afternoon) passed the same health checks but erased the boxes' axis from the features (probe axis R²
+        # -0.38) and fine-tuned 13 mAP below scratch on protocol v2 (BENCHMARKS.md). Before: a shift only
+        # (TRANSLATE_STD [2.0, 2.0, 0.2]), solved by the backbone alone
+        VIEW_AUG: {FLIP_X: False, FLIP_Y: False, ROT_RANGE: [-0.78539816, 0.78539816], SCALE_RANGE: [0.8, 1.25],
                    TRANSLATE_STD: [0.0, 0.0, 0.0], DROPOUT: 0.1, MAX_POINTS: 20000}
         NUM_RESERVED: 3000
         CENTRAL_RATIO: 0.8
