@@ -4,9 +4,10 @@
     python benchmarks/pretext_screen.py --report
 
 For each named setting (`SETTINGS`: `--set` overrides of the shipped pre-training cfg,
-`cfgs/trail_models/second_tiny_kitti.yaml`): pre-train through `scripts/train.py` on the campaign's pre-training
-frames (simulator seed 7, 200 frames, the 100 train frames, labels never read; one scene of two views per step),
-with the shortcut measure every `--interval` steps; then
+`cfgs/trail_models/second_tiny_kitti.yaml`, after `SCREEN_BASE`, the keys that cfg had when the screen began): pre-
+train through `scripts/train.py` on the campaign's pre-training frames (simulator seed 7, 200 frames, the 100 train
+frames, labels never read; one scene of two views per step), with the shortcut measure every `--interval` steps;
+then
 
 * health: `python -m pcdet_trail.tools.pretext_health` on its log (the descriptor used: intact − geometry-permuted
   IPD accuracy; the pretext not solved in the first 10 % of the steps);
@@ -50,7 +51,14 @@ def _views(flip: bool, rot: float, scale: str) -> List[str]:
 PAPER_VIEWS = _views(True, 3.14159265, "0.5,1.5")  # TraIL-Det §4.1
 PC_VIEWS = _views(True, 3.14159265, "0.8,1.25")  # ProposalContrast's released per-view augmentation
 MILD_VIEWS = _views(False, 0.78539816, "0.8,1.25")  # no flips, +-pi/4
-# name -> --set overrides of PRETRAIN_CFG (views: the cfg's shift-only `translate` unless the name says otherwise)
+# Every TraIL setting starts from PRETRAIN_CFG as it was when the screen began (2026-12-24 morning: the shift-only
+# `translate` views, the TraIL in view metres, unstandardised), so a setting means the same after the shipped cfg
+# moves on (it took pc_scene_bn's keys that afternoon, mild_scene_bn's that evening)
+_VIEW = "DATA_CONFIG.TRAIL_VIEWS.VIEW_AUG."
+SCREEN_BASE = [_VIEW + "FLIP_X", "False", _VIEW + "FLIP_Y", "False", _VIEW + "ROT_RANGE", "0,0", _VIEW + "SCALE_RANGE",
+               "1,1", _VIEW + "TRANSLATE_STD", "2.0,2.0,0.2", "MODEL.TRAIL.DESCRIPTOR.BALL_SCALE", "view",
+               "MODEL.TRAIL.DESCRIPTOR.EMBED", "none"]
+# name -> --set overrides of SCREEN_BASE (views: the shift-only `translate` unless the name says otherwise)
 SETTINGS: Dict[str, List[str]] = {
     "slots": ["MODEL.TRAIL.DESCRIPTOR.POINTS", "slots"],  # the TraIL of 2026-12: over the 16 random slots
     "rank": ["MODEL.TRAIL.DESCRIPTOR.ROWS", "rank"],  # over the whole ball, rows appended to the slots by rank
@@ -114,14 +122,17 @@ def pretrain(work: Path, name: str, steps: int, interval: int) -> Dict:
     out = work / "runs" / f"{name}_i{steps}"
     epochs = max(1, math.ceil(steps / (PRETRAIN_DATA[1] // 2)))
     ckpt = out / "ckpt" / f"checkpoint_epoch_{epochs}.pth"
-    health_sets = [] if name in PEER_CFGS else ["MODEL.TRAIL.HEALTH.INTERVAL", interval]
+    health_sets = [] if name in PEER_CFGS else ["MODEL.TRAIL.HEALTH.INTERVAL", interval, *SCREEN_BASE]
     args = ["--cfg_file", PEER_CFGS.get(name, PRETRAIN_CFG), "--output_dir", out, "--epochs", epochs, "--batch_size",
             1, "--workers", 0, "--max_ckpt_save_num", 1, "--logger_iter_interval", interval, "--seed", 0,
             "--set", "DATA_CONFIG.DATA_PATH", simulated(work, *PRETRAIN_DATA), *health_sets, *SETTINGS[name]]
     wall = 0.0
     if not ckpt.is_file():
         wall = run_logged([sys.executable, "scripts/train.py", *args], out / "run.log")
+    from benchmarks.campaign.runner import cfg_sha256
+
     return {"ckpt": ckpt, "out": out, "wall_s": round(wall, 1), "epochs": epochs,
+            "cfg_sha256": cfg_sha256([str(a) for a in args]),
             "command": "python scripts/train.py " + " ".join(str(a) for a in args).replace(str(work), "<work>")}
 
 
@@ -168,7 +179,7 @@ def screen(args) -> None:
         checked = health(run, name)
         probed = probe(work, {name: run["ckpt"]}, 0)[name]
         record = {"setting": name, "overrides": SETTINGS[name], "steps": args.steps, "interval": args.interval,
-                  "command": run["command"], "wall_s": run["wall_s"], "health": checked,
+                  "command": run["command"], "cfg_sha256": run["cfg_sha256"], "wall_s": run["wall_s"], "health": checked,
                   "probe": probed, "probe_random_init": reference, "probe_supervised": supervised,
                   "pretrain_cfg": PEER_CFGS.get(name, PRETRAIN_CFG),
                   "finished": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}

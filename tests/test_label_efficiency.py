@@ -262,13 +262,13 @@ def test_pretraining_takes_the_fine_tuning_voxels_by_default(tmp_path):
 
 def test_the_shipped_tiny_pretraining_cfg_is_the_benchmarks_in_domain_one(tmp_path):
     """cfgs/trail_models/second_tiny_kitti.yaml is what the driver pre-trains in-domain with `--views
-    proposalcontrast` (its per-view keys since 2026-12-24) and its default voxels: the campaign's `trail` init, which
+    heading_kept` (its per-view keys since 2026-12-24) and its default voxels: the campaign's `trail` init, which
     `bash scripts/quickstart.sh` with QUICKSTART_PRETRAIN=1 runs."""
     from easydict import EasyDict
     from pcdet_trail.config import cfg_from_yaml_file
 
     bench = le.Benchmark(le.parse_args(["--out", str(tmp_path), "--dry_run", "--pretrain_data", "kitti", "--views",
-                                        "proposalcontrast"]))
+                                        "heading_kept"]))
     made = le._plain(cfg_from_yaml_file(str(bench.pretrain_cfg("second")), EasyDict()))
     shipped = le._plain(cfg_from_yaml_file(str(REPO / "cfgs" / "trail_models" / "second_tiny_kitti.yaml"),
                                            EasyDict()))
@@ -416,7 +416,7 @@ def test_every_variant_and_view_setting_applies_to_the_shipped_pretraining_cfgs(
             node = cfg
             for part in key.split("."):
                 node = node[part]
-            assert str(node) == value, (name, key)
+            assert str(node).replace(" ", "").strip("[]") == value, (name, key)  # a list as --set writes it
     for views, keys in le.VIEWS.items():
         cfg = cfg_from_yaml_file(pretrain_cfg, EasyDict())
         view_aug = cfg.DATA_CONFIG.TRAIL_VIEWS.VIEW_AUG

@@ -31,3 +31,28 @@ def test_report_rechecks_health_and_lists_peers(tmp_path):
     assert rows["pointcontrast"].count("—") == 5 and all(line.count("|") == header_cells for line in table)
     assert set(pretext_screen.PEER_CFGS) <= set(pretext_screen.SETTINGS)
     assert all((REPO / cfg).is_file() for cfg in pretext_screen.PEER_CFGS.values())
+
+
+def _final_cfg(*sets):
+    from benchmarks.campaign.runner import cfg_sha256
+
+    return cfg_sha256(["--cfg_file", pretext_screen.PRETRAIN_CFG, "--set", "DATA_CONFIG.DATA_PATH", "data", *sets])
+
+
+def test_settings_keep_their_meaning_when_the_shipped_cfg_moves_on():
+    """A screened setting is SCREEN_BASE + its overrides, not whatever the shipped cfg holds today: the screen's
+    `mild_scene_bn` is the shipped tiny cfg, its `pc_scene_bn` the campaign's `trail_pc_views`, and the plain
+    settings run the shift-only views with the unscaled, unstandardised TraIL they were measured with."""
+    from benchmarks.label_efficiency import VARIANTS
+
+    screened = {name: _final_cfg(*pretext_screen.SCREEN_BASE, *pretext_screen.SETTINGS[name])
+                for name in ("mild_scene_bn", "pc_scene_bn", "rank")}
+    assert screened["mild_scene_bn"] == _final_cfg()
+    assert screened["pc_scene_bn"] == _final_cfg(*VARIANTS["trail_pc_views"])
+    shift_only = ["DATA_CONFIG.TRAIL_VIEWS.VIEW_AUG.FLIP_X", "False", "DATA_CONFIG.TRAIL_VIEWS.VIEW_AUG.FLIP_Y", "False",
+                  "DATA_CONFIG.TRAIL_VIEWS.VIEW_AUG.ROT_RANGE", "0,0", "DATA_CONFIG.TRAIL_VIEWS.VIEW_AUG.SCALE_RANGE",
+                  "1,1", "DATA_CONFIG.TRAIL_VIEWS.VIEW_AUG.TRANSLATE_STD", "2.0,2.0,0.2",
+                  "MODEL.TRAIL.DESCRIPTOR.BALL_SCALE", "view", "MODEL.TRAIL.DESCRIPTOR.EMBED", "none",
+                  "MODEL.TRAIL.DESCRIPTOR.ROWS", "rank"]
+    assert screened["rank"] == _final_cfg(*shift_only)
+    assert len(set(screened.values())) == 3

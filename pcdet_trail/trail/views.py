@@ -68,9 +68,10 @@ VIEW_PRESETS: Dict[str, dict] = {
     "translate": {"SHARED_AUG": dict(_PC_SHARED), "NUM_RESERVED": 3000,
                   "VIEW_AUG": {**_NO_VIEW_CHANGE, "TRANSLATE_STD": [2.0, 2.0, 0.2], "DROPOUT": 0.1,
                                "MAX_POINTS": 20000}},
-    # between translate and paper: no flips, ±π/4, [0.8, 1.25] (label_efficiency.py's `--views mild` is another one)
+    # between translate and paper: no flips, ±π/4, [0.8, 1.25], the views of cfgs/trail_models/second_tiny_kitti.yaml
+    # since 2026-12-24 (at its 20 000-point budget); label_efficiency.py's `--views mild` is another one
     "mild": {"SHARED_AUG": dict(_PC_SHARED), "NUM_RESERVED": 18000,
-             "VIEW_AUG": {**_NO_VIEW_CHANGE, "ROT_RANGE": [-0.785398, 0.785398], "SCALE_RANGE": [0.8, 1.25],
+             "VIEW_AUG": {**_NO_VIEW_CHANGE, "ROT_RANGE": [-0.78539816, 0.78539816], "SCALE_RANGE": [0.8, 1.25],
                           "DROPOUT": 0.1, "MAX_POINTS": 120000}},
     # the control for descriptor tests: both views are the base cloud (no per-view change, every point kept)
     "identical": {"SHARED_AUG": dict(_PC_SHARED), "NUM_RESERVED": 18000,

@@ -135,10 +135,10 @@ def test_bad_cfg_is_a_one_line_error():
 
 
 # ------------------------------------------------------------------------------------------ presets
-# DATA_CONFIG.TRAIL_VIEWS of cfgs/trail_models/second_tiny_kitti.yaml before it named `PRESET: translate`
+# DATA_CONFIG.TRAIL_VIEWS of cfgs/trail_models/second_tiny_kitti.yaml, written out (since 2026-12-24: the `mild` views)
 TINY_VIEWS_EXPLICIT = {
     "SHARED_AUG": {"FLIP_X": True, "FLIP_Y": True, "ROT_RANGE": [-0.3925, 0.3925], "SCALE_RANGE": [0.95, 1.05]},
-    "VIEW_AUG": {"FLIP_X": True, "FLIP_Y": True, "ROT_RANGE": [-3.14159265, 3.14159265], "SCALE_RANGE": [0.8, 1.25],
+    "VIEW_AUG": {"FLIP_X": False, "FLIP_Y": False, "ROT_RANGE": [-0.78539816, 0.78539816], "SCALE_RANGE": [0.8, 1.25],
                  "TRANSLATE_STD": [0.0, 0.0, 0.0], "DROPOUT": 0.1, "MAX_POINTS": 20000},
     "NUM_RESERVED": 3000, "CENTRAL_RATIO": 0.8, "EGO_HALF_SIZE": 3.0,
     "GROUND": {"ENABLED": True, "DISTANCE_THRESHOLD": 0.2, "MAX_TRIALS": 50, "FIT_POINTS": 5000, "MARK_RATIO": 0.7,
@@ -166,7 +166,7 @@ def test_preset_values():
         dropout=0.1, max_points=20000)
     assert parse({"PRESET": "translate"}).num_reserved == 3000
     assert parse({"PRESET": "mild"}).view == views.AugConfig(
-        flip_x=False, flip_y=False, rot_range=(-0.785398, 0.785398), scale_range=(0.8, 1.25), dropout=0.1,
+        flip_x=False, flip_y=False, rot_range=(-0.78539816, 0.78539816), scale_range=(0.8, 1.25), dropout=0.1,
         max_points=120000)
     assert parse({"PRESET": "identical"}).view == views.AugConfig(
         flip_x=False, flip_y=False, rot_range=(0.0, 0.0), scale_range=(1.0, 1.0), dropout=0.0, max_points=None)
@@ -215,29 +215,29 @@ def test_identical_preset_gives_two_equal_views():
     np.testing.assert_array_equal(pairs.centers[0], pairs.centers[1])
 
 
-def test_second_tiny_cfg_views_are_the_proposalcontrast_preset_at_its_point_budget():
-    """The shipped cfg parses as its explicit values, and so does `PRESET: proposalcontrast` with the cfg's point
+def test_second_tiny_cfg_views_are_the_mild_preset_at_its_point_budget():
+    """The shipped cfg parses as its explicit values, and so does `PRESET: mild` with the cfg's point
     budget (dropout 0.1, 20 000 points, 3 000 reserved) and its non-view keys (the cfg itself must write the views
     out: its _BASE_CONFIG_ second_kitti.yaml does, and those keys win over a preset)."""
     explicit = views.TrailViewsConfig.from_cfg(TINY_VIEWS_EXPLICIT)
     shipped = cfg_from_yaml_file(ROOT_DIR / "cfgs" / "trail_models" / "second_tiny_kitti.yaml", EasyDict())
     assert views.TrailViewsConfig.from_cfg(shipped.DATA_CONFIG.TRAIL_VIEWS) == explicit
     rest = {k: v for k, v in TINY_VIEWS_EXPLICIT.items() if k not in ("SHARED_AUG", "VIEW_AUG")}
-    preset = {"PRESET": "proposalcontrast", **rest, "VIEW_AUG": {"DROPOUT": 0.1, "MAX_POINTS": 20000}}
+    preset = {"PRESET": "mild", **rest, "VIEW_AUG": {"MAX_POINTS": 20000}}
     assert views.TrailViewsConfig.from_cfg(preset) == explicit
 
 
 @pytest.mark.parametrize("cfg_name", ["second_tiny_kitti.yaml", "second_kitti.yaml"])
 def test_set_names_a_preset_in_any_trail_cfg(cfg_name):
-    """`--set DATA_CONFIG.TRAIL_VIEWS.PRESET mild` adds the key to a cfg without one (config.OPTIONAL_KEYS); keys the
+    """`--set DATA_CONFIG.TRAIL_VIEWS.PRESET paper` adds the key to a cfg without one (config.OPTIONAL_KEYS); keys the
     cfg has (its _BASE_CONFIG_'s included; the shipped cfgs write every view key out) still win over the preset's."""
     cfg = cfg_from_yaml_file(ROOT_DIR / "cfgs" / "trail_models" / cfg_name, EasyDict())
     before = views.TrailViewsConfig.from_cfg(cfg.DATA_CONFIG.TRAIL_VIEWS)
-    cfg_from_list(["DATA_CONFIG.TRAIL_VIEWS.PRESET", "mild"], cfg)
+    cfg_from_list(["DATA_CONFIG.TRAIL_VIEWS.PRESET", "paper"], cfg)
     block = cfg.DATA_CONFIG.TRAIL_VIEWS
-    assert block.PRESET == "mild" and views.TrailViewsConfig.from_cfg(block) == before
-    del block.VIEW_AUG["ROT_RANGE"]  # a key the cfg leaves out comes from the preset
-    assert views.TrailViewsConfig.from_cfg(block).view.rot_range == (-0.785398, 0.785398)
+    assert block.PRESET == "paper" and views.TrailViewsConfig.from_cfg(block) == before
+    del block.VIEW_AUG["SCALE_RANGE"]  # a key the cfg leaves out comes from the preset
+    assert views.TrailViewsConfig.from_cfg(block).view.scale_range == (0.5, 1.5)
 
 
 # ------------------------------------------------------------------------------------ dataset pipeline
