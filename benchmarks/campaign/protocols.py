@@ -63,12 +63,14 @@ PROTOCOLS: Dict[str, Protocol] = {
     # protocol v2's schedule probe: the same runs with half and twice the steps (has scratch stopped rising?)
     "v2_s200": Protocol("v2_s200", "protocol v2 with 200 steps", kitti_frames=400, finetune_iters=200),
     "v2_s800": Protocol("v2_s800", "protocol v2 with 800 steps", kitti_frames=400, finetune_iters=800),
+    # scratch rose 53 -> 80 mAP from 400 to 800 steps (BENCHMARKS.md): where does it stop?
+    "v2_s1600": Protocol("v2_s1600", "protocol v2 with 1600 steps", kitti_frames=400, finetune_iters=1600),
     # tiny sizes for the tests and `--smoke`: checks the pipeline in minutes
     "smoke": Protocol("smoke", "8 simulated frames, 4 steps", kitti_frames=8, finetune_iters=4, pretrain_frames=8,
                       pretrain_iters=4, kept_checkpoints=2, precise_bn_passes=1),
 }
 DEFAULT_PROTOCOL = "v2"
-SCHEDULE_FAMILY = {"v2": ("v2_s200", "v2", "v2_s800")}  # protocols that differ from the key's in steps only
+SCHEDULE_FAMILY = {"v2": ("v2_s200", "v2", "v2_s800", "v2_s1600")}  # protocols that differ from the key's in steps only
 
 
 def get_protocol(name: str) -> Protocol:
