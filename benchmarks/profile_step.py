@@ -44,16 +44,24 @@ JOBS = {"second": ("cfgs/kitti_models/second_tiny.yaml", 2),
 PHASES = ("forward", "backward", "optimizer")
 
 
-def simulated(root: Path, frames: int) -> Path:
-    if not (root / "kitti_infos_train.pkl").is_file():
+def simulated(root: Path, frames: int, data_format: str = "kitti") -> Path:
+    """A simulated set (simulator seed 0) at `root`, made once."""
+    if not any(root.glob("*infos_train*.pkl")) and not any(root.glob("*/*infos_train*.pkl")):
+        extra = ["--frames_per_sequence", str(max(1, frames // 2))] if data_format == "waymo" else []
         subprocess.run([sys.executable, "-m", "pcdet_trail.datasets.synthetic", "--out", str(root), "--format",
-                        "kitti", "--frames", str(frames), "--seed", "0", "--create_infos"], cwd=REPO, check=True,
-                       capture_output=True)
+                        data_format, "--frames", str(frames), "--seed", "0", "--create_infos", *extra], cwd=REPO,
+                       check=True, capture_output=True)
     return root
 
 
 def build(job: str, data: Path, sets: List[str] = ()):
     """(model in train mode, optimizer, dataloader with workers=0, cfg) of `job` on `data` (`sets`: --set pairs)."""
+    cfg_file, batch = JOBS[job]
+    return build_cfg(cfg_file, batch, data, sets)
+
+
+def build_cfg(cfg_file: str, batch: int, data: Path, sets: List[str] = (), training: bool = True):
+    """(model, optimizer, dataloader with workers=0, cfg) of any cfg on `data`, the model in train mode."""
     from easydict import EasyDict
 
     from pcdet_trail.config import cfg_from_list, cfg_from_yaml_file
@@ -62,12 +70,11 @@ def build(job: str, data: Path, sets: List[str] = ()):
     from pcdet_trail.models import build_network
     from pcdet_trail.utils.common_utils import set_random_seed
 
-    cfg_file, batch = JOBS[job]
     cfg = cfg_from_yaml_file(str(REPO / cfg_file), EasyDict())
     cfg_from_list(["DATA_CONFIG.DATA_PATH", str(data), *sets], cfg)
     set_random_seed(0)
     dataset, loader, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch, dist=False, workers=0, seed=0,
-                                          training=True)
+                                          training=training)
     model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), dataset)
     model.train()
     return model, build_optimizer(model, cfg.OPTIMIZATION), loader, cfg

@@ -436,3 +436,34 @@ def test_an_extra_variant_runs_alone_with_its_overrides(tmp_path):
                                                 "MODEL.TRAIL.DESCRIPTOR.NSAMPLE": "256"}
     assert le.VARIANTS["trail_slots"] == ["MODEL.TRAIL.DESCRIPTOR.POINTS", "slots"]  # the TraIL before 2026-12-24
     assert "trail_ball256" not in le.parse_args(["--out", str(tmp_path)]).ablations  # not a Table-3 default
+
+
+def test_parta2_is_a_detector_of_the_driver_and_its_pretraining_builds_the_encoder(tmp_path):
+    """`--detectors parta2` fine-tunes Part-A2-Anchor (tiny) from SECOND's pre-training cfg: the driver lists its
+    runs, and the pre-training cfg it writes builds every tensor it shares with Part-A2's backbone at Part-A2's
+    shape (UNetV2's encoder; its decoder is new)."""
+    from easydict import EasyDict
+
+    from pcdet_trail.config import cfg_from_yaml_file
+    from pcdet_trail.datasets import build_dataloader
+    from pcdet_trail.datasets.synthetic import kitti_writer, sensor
+    from pcdet_trail.models import build_network
+
+    bench = le.Benchmark(le.parse_args(["--out", str(tmp_path / "out"), "--dry_run", "--detectors", "parta2",
+                                        "--seeds", "0", "--ratios", "0.2", "--pretrain_data", "kitti"]))
+    assert [v for v, _, _ in bench.finetune_runs("parta2")] == list(le.MAIN_VARIANTS)
+    root = tmp_path / "kitti"
+    kitti_writer.write_dataset(root, 2, 0, seed=0, lidar=sensor.hdl64e(512), log=lambda *_: None)
+
+    def state(cfg_file):
+        cfg = cfg_from_yaml_file(str(cfg_file), EasyDict())
+        cfg.DATA_CONFIG.DATA_PATH, cfg.DATA_CONFIG.UNLABELED = str(root), True
+        cfg.DATA_CONFIG.DATA_SPLIT = EasyDict({"train": "train", "test": "train"})
+        dataset, _, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=1, dist=False, workers=0,
+                                         training=False)
+        return build_network(cfg.MODEL, len(cfg.CLASS_NAMES), dataset).state_dict()
+
+    pre, ft = state(bench.pretrain_cfg("parta2")), state(REPO / le.DETECTORS["parta2"][0])
+    shared = [k for k in ft if k.startswith(("backbone_3d.", "backbone_2d.")) and k in pre]
+    assert len(shared) == 120 and all(pre[k].shape == ft[k].shape for k in shared)
+    assert {k.split(".")[1] for k in ft if k.startswith("backbone_3d.") and k not in pre} >= {"conv_up_t4", "conv5"}

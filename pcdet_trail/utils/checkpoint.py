@@ -277,7 +277,29 @@ def load_params_from_file(model: torch.nn.Module, filename: PathLike, logger: Op
         if key not in update_model_state:
             logger.info(f"Not updated weight {key}: {tuple(state_dict[key].shape)}")
     logger.info(f"==> Done (loaded {len(update_model_state)}/{len(state_dict)})")
+    for line in load_summary(state_dict, update_model_state):
+        logger.info(line)
     return state_dict, update_model_state
+
+
+def load_summary(state_dict: StateDict, loaded: StateDict) -> List[str]:
+    """What a partial load did, per top-level module: 'backbone_3d 60/84, backbone_2d 40/40, dense_head 0/6', and
+    for a module loaded in part, its sub-modules that are new (kept at their initialisation), e.g. the decoder of
+    Part-A2's UNetV2 after a SECOND backbone. Empty when everything loaded."""
+    if len(loaded) == len(state_dict):
+        return []
+    modules: Dict[str, List[str]] = {}
+    for key in state_dict:
+        if key != "global_step":
+            modules.setdefault(key.split(".")[0], []).append(key)
+    counts = ", ".join(f"{m} {sum(k in loaded for k in keys)}/{len(keys)}" for m, keys in modules.items())
+    lines = [f"==> Loaded per module: {counts}"]
+    for module, keys in modules.items():
+        new = [k for k in keys if k not in loaded]
+        if new and len(new) < len(keys):
+            parts = list(dict.fromkeys(k.split(".")[1] if k.count(".") > 1 else k for k in new))
+            lines.append(f"==> New in {module} (kept at their initialisation): {', '.join(parts)}")
+    return lines
 
 
 def _first_line(err: BaseException) -> str:

@@ -33,10 +33,12 @@ def _pretrain_model(finetune_cfg: EasyDict, dataset, seed: int = 1):
     return model
 
 
-def _transfer(tmp_path, caplog, finetune_cfg: EasyDict, pre_dataset, ft_dataset):
+def _transfer(tmp_path, caplog, finetune_cfg: EasyDict, pre_dataset, ft_dataset, finetune_model_cfg=None):
+    """Pre-train with `finetune_cfg`'s backbone blocks, load into `finetune_model_cfg` (default the same cfg)."""
     pretrained = _pretrain_model(finetune_cfg, pre_dataset)
     path = save_checkpoint(checkpoint_state(pretrained, epoch=1, it=1), tmp_path / "trail")
-    finetune = build_network(finetune_cfg.MODEL, len(finetune_cfg.CLASS_NAMES), ft_dataset)
+    target = finetune_model_cfg or finetune_cfg
+    finetune = build_network(target.MODEL, len(target.CLASS_NAMES), ft_dataset)
     before = {k: v.clone() for k, v in finetune.state_dict().items()}
     project = logging.getLogger("pcdet_trail")  # the transfer rule logs there
     saved_level = project.level
@@ -154,3 +156,44 @@ def test_waymo_to_kitti_pretraining_cfgs_align_the_points_and_build_the_kitti_ba
     backbone = [k for k in ft if k.startswith(BACKBONE_MODULES)]
     assert backbone and all(k in pre for k in backbone)
     assert {k: tuple(ft[k].shape) for k in backbone} == {k: tuple(pre[k].shape) for k in backbone}
+
+
+# ------------------------------------------------------------- the Table-2 detectors (issue 37 item 3)
+@pytest.mark.parametrize("cfg_name,data,new_in_backbone", [
+    # Part-A2's UNetV2 = VoxelBackBone8x's encoder (same key names) + a decoder the pre-training has not
+    ("kitti_models/PartA2_tiny.yaml", "kitti", {"conv_up_t4", "conv_up_m4", "inv_conv4", "conv_up_t3", "conv_up_m3",
+                                                "inv_conv3", "conv_up_t2", "conv_up_m2", "inv_conv2", "conv_up_t1",
+                                                "conv_up_m1", "conv5"}),
+    ("kitti_models/voxel_rcnn_car_tiny.yaml", "kitti", set()),
+    ("waymo_models/pv_rcnn_with_centerhead_rpn_tiny.yaml", "waymo", set()),  # two-stage CenterPoint (PV-RCNN head)
+    ("waymo_models/voxel_rcnn_with_centerhead_dyn_voxel_tiny.yaml", "waymo", set()),
+])
+def test_second_pretraining_loads_into_the_table2_detectors(tmp_path, caplog, kitti_root, waymo_root, cfg_name, data,
+                                                            new_in_backbone):
+    """A TraIL-Det checkpoint of SECOND's backbone (VoxelBackBone8x + BaseBEVBackbone) fine-tunes Part-A2 (its
+    UNetV2 encoder) and the two-stage CenterPoints: every pre-trained backbone tensor is taken, what the
+    pre-training does not have keeps its initialisation, and the load report names the new sub-modules."""
+    finetune_cfg = load_cfg(ROOT_DIR / "cfgs" / cfg_name)
+    root = kitti_root if data == "kitti" else waymo_root
+    dataset, _ = make_dataset(finetune_cfg.DATA_CONFIG, root, finetune_cfg.CLASS_NAMES, training=False)
+    donor_cfg = copy.deepcopy(finetune_cfg)
+    donor_cfg.MODEL.BACKBONE_3D = EasyDict({"NAME": "VoxelBackBone8x"})  # SECOND's backbone
+    donor_cfg.MODEL.VFE = EasyDict({"NAME": "MeanVFE"})  # DynMeanVFE / MeanVFE: neither has weights
+    before, after, disk, backbone = _transfer(tmp_path, caplog, donor_cfg, dataset, dataset,
+                                              finetune_model_cfg=finetune_cfg)
+    taken = [k for k in backbone if k in disk]
+    assert len(taken) > 20
+    for key in taken:
+        torch.testing.assert_close(after[key], disk[key].to(after[key].dtype), msg=key)
+    for key in after:
+        if key not in disk and key != "global_step":
+            torch.testing.assert_close(after[key], before[key], msg=key)
+    new = {k.split(".")[1] for k in backbone if k not in disk}
+    assert new == new_in_backbone
+    assert "skipped (not in the model: trail_embed, trail_head, trail_input, trail_mae)" in caplog.text
+    assert "==> Loaded per module: " in caplog.text and "dense_head 0/" in caplog.text
+    if new_in_backbone:
+        line = next(x for x in caplog.text.splitlines() if "==> New in backbone_3d" in x)
+        assert set(line.split(": ", 1)[1].split(", ")) == new_in_backbone
+    else:
+        assert "==> New in backbone_3d" not in caplog.text
