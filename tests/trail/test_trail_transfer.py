@@ -197,3 +197,25 @@ def test_second_pretraining_loads_into_the_table2_detectors(tmp_path, caplog, ki
         assert set(line.split(": ", 1)[1].split(", ")) == new_in_backbone
     else:
         assert "==> New in backbone_3d" not in caplog.text
+
+
+@pytest.mark.parametrize("trail_cfg,finetune_cfg_name,data,mismatched", [
+    ("trail_models/second_kitti.yaml", "kitti_models/PartA2.yaml", "kitti", ()),
+    ("trail_models/second_kitti.yaml", "kitti_models/voxel_rcnn_car.yaml", "kitti", ("backbone_2d.",)),
+    ("trail_models/second_waymo.yaml", "waymo_models/pv_rcnn_with_centerhead_rpn.yaml", "waymo", ()),
+    ("trail_models/pv_rcnn_waymo.yaml", "waymo_models/voxel_rcnn_with_centerhead_dyn_voxel.yaml", "waymo", ()),
+])
+def test_full_size_pretraining_cfgs_fit_the_table2_detectors(kitti_root, waymo_root, trail_cfg, finetune_cfg_name,
+                                                             data, mismatched):
+    """The shipped full-size pre-training cfgs against the Table-2 detectors (docs/cfg_reference.md): every backbone
+    tensor both build has one shape, except Voxel R-CNN's narrower BEV backbone."""
+    root = kitti_root if data == "kitti" else waymo_root
+    pre_cfg, ft_cfg = load_cfg(ROOT_DIR / "cfgs" / trail_cfg), load_cfg(ROOT_DIR / "cfgs" / finetune_cfg_name)
+    pre_data, _ = make_dataset(pre_cfg.DATA_CONFIG, root, pre_cfg.CLASS_NAMES, training=False)
+    ft_data, _ = make_dataset(ft_cfg.DATA_CONFIG, root, ft_cfg.CLASS_NAMES, training=False)
+    pre = build_network(pre_cfg.MODEL, len(pre_cfg.CLASS_NAMES), pre_data).state_dict()
+    ft = build_network(ft_cfg.MODEL, len(ft_cfg.CLASS_NAMES), ft_data).state_dict()
+    shared = [k for k in ft if k.startswith(BACKBONE_MODULES) and k in pre]
+    assert len([k for k in shared if k.startswith("backbone_3d.")]) >= 60
+    differing = {k.split(".")[0] for k in shared if pre[k].shape != ft[k].shape}
+    assert differing == {m.rstrip(".") for m in mismatched}
