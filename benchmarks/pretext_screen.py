@@ -97,6 +97,23 @@ PEER_CFGS = {"pointcontrast": "cfgs/peer_models/second_tiny_pointcontrast_kitti.
              "depthcontrast": "cfgs/peer_models/second_tiny_depthcontrast_kitti.yaml",
              "occupancy_mae": "cfgs/peer_models/second_tiny_occupancy_mae_kitti.yaml"}
 SETTINGS.update({name: [] for name in PEER_CFGS})
+# a peer method with --set overrides of its cfg: name -> (method, overrides). Occupancy-MAE as released predicted
+# "empty" everywhere within 200 steps (recall 0: 0.08 % of the grid is occupied), so the positive weight and the
+# coarser target are tried before the method is judged on this protocol
+PEER_VARIANTS = {"occupancy_mae_pw100": ("occupancy_mae", ["MODEL.OCCUPANCY_MAE.POS_WEIGHT", "100"]),
+                 "occupancy_mae_s2_pw30": ("occupancy_mae", ["MODEL.OCCUPANCY_MAE.TARGET_STRIDE", "2",
+                                                             "MODEL.OCCUPANCY_MAE.POS_WEIGHT", "30"])}
+SETTINGS.update({name: sets for name, (_, sets) in PEER_VARIANTS.items()})
+
+
+def peer_of(name: str) -> Optional[str]:
+    """The peer method a setting runs (None: a TraIL-Det setting)."""
+    return name if name in PEER_CFGS else PEER_VARIANTS[name][0] if name in PEER_VARIANTS else None
+
+
+def cfg_of(name: str) -> str:
+    peer = peer_of(name)
+    return PEER_CFGS[peer] if peer is not None else PRETRAIN_CFG
 
 
 def run_logged(cmd: Sequence, log: Path) -> float:
@@ -122,8 +139,8 @@ def pretrain(work: Path, name: str, steps: int, interval: int) -> Dict:
     out = work / "runs" / f"{name}_i{steps}"
     epochs = max(1, math.ceil(steps / (PRETRAIN_DATA[1] // 2)))
     ckpt = out / "ckpt" / f"checkpoint_epoch_{epochs}.pth"
-    health_sets = [] if name in PEER_CFGS else ["MODEL.TRAIL.HEALTH.INTERVAL", interval, *SCREEN_BASE]
-    args = ["--cfg_file", PEER_CFGS.get(name, PRETRAIN_CFG), "--output_dir", out, "--epochs", epochs, "--batch_size",
+    health_sets = [] if peer_of(name) else ["MODEL.TRAIL.HEALTH.INTERVAL", interval, *SCREEN_BASE]
+    args = ["--cfg_file", cfg_of(name), "--output_dir", out, "--epochs", epochs, "--batch_size",
             1, "--workers", 0, "--max_ckpt_save_num", 1, "--logger_iter_interval", interval, "--seed", 0,
             "--set", "DATA_CONFIG.DATA_PATH", simulated(work, *PRETRAIN_DATA), *health_sets, *SETTINGS[name]]
     wall = 0.0
@@ -141,7 +158,7 @@ def health(run: Dict, name: str) -> Dict:
     from pcdet_trail.tools.pretext_health import last_step, shortcut_records
     from pcdet_trail.trail.health import pretext_health
 
-    if name in PEER_CFGS:
+    if peer_of(name):
         return {"verdict": None, "measures": []}
     log = run["out"] / "tensorboard"
     records = shortcut_records(log)
@@ -181,7 +198,7 @@ def screen(args) -> None:
         record = {"setting": name, "overrides": SETTINGS[name], "steps": args.steps, "interval": args.interval,
                   "command": run["command"], "cfg_sha256": run["cfg_sha256"], "wall_s": run["wall_s"], "health": checked,
                   "probe": probed, "probe_random_init": reference, "probe_supervised": supervised,
-                  "pretrain_cfg": PEER_CFGS.get(name, PRETRAIN_CFG),
+                  "pretrain_cfg": cfg_of(name),
                   "finished": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
         path = RESULTS / f"{name}_i{args.steps}.json"
         tmp = path.with_suffix(".json.tmp")

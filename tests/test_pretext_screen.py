@@ -56,3 +56,17 @@ def test_settings_keep_their_meaning_when_the_shipped_cfg_moves_on():
                   "MODEL.TRAIL.DESCRIPTOR.ROWS", "rank"]
     assert screened["rank"] == _final_cfg(*shift_only)
     assert len(set(screened.values())) == 3
+
+
+def test_peer_variants_run_their_methods_cfg_with_their_overrides():
+    """Occupancy-MAE's screen variants: the method's own cfg, their --set keys exist there, no TraIL health."""
+    from easydict import EasyDict
+
+    from pcdet_trail.config import cfg_from_list, cfg_from_yaml_file
+
+    for name, (method, sets) in pretext_screen.PEER_VARIANTS.items():
+        assert pretext_screen.peer_of(name) == method and pretext_screen.SETTINGS[name] == sets
+        cfg = cfg_from_list(sets, cfg_from_yaml_file(str(REPO / pretext_screen.cfg_of(name)), EasyDict()))
+        assert cfg.MODEL.NAME == "OccupancyMAEPretrain"
+        assert float(cfg.MODEL.OCCUPANCY_MAE.POS_WEIGHT) == float(sets[sets.index("MODEL.OCCUPANCY_MAE.POS_WEIGHT") + 1])
+    assert pretext_screen.peer_of("mild_scene_bn") is None and pretext_screen.cfg_of("rank") == pretext_screen.PRETRAIN_CFG
