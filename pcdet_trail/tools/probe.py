@@ -259,7 +259,7 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     p.add_argument("--ckpt", nargs="*", default=[], help="checkpoints to probe (pre-training or detector)")
     p.add_argument("--names", nargs="*", default=None, help="a name per --ckpt for the table (default: file names)")
     p.add_argument("--random_inits", type=int, default=2, help="random initialisations probed beside them")
-    p.add_argument("--data_path", default=None, help="DATA_CONFIG.DATA_PATH")
+    p.add_argument("--data_path", default=None, help="DATA_CONFIG.DATA_PATH (relative to the current directory)")
     p.add_argument("--fit_split", default="train", help="DATA_SPLIT key fitted on")
     p.add_argument("--score_split", default="test", help="DATA_SPLIT key scored on")
     p.add_argument("--max_frames", type=int, default=None, help="at most this many frames per split")
@@ -280,8 +280,8 @@ def run(args: argparse.Namespace) -> Dict[str, Dict[str, float]]:
     cfg = cfg_from_yaml_file(args.cfg_file, EasyDict())
     if args.set_cfgs:
         cfg_from_list(args.set_cfgs, cfg)
-    if args.data_path:
-        cfg.DATA_CONFIG.DATA_PATH = args.data_path
+    if args.data_path:  # a command-line path is the caller's (cfg DATA_PATHs are relative to scripts/, OpenPCDet's tools/)
+        cfg.DATA_CONFIG.DATA_PATH = str(Path(args.data_path).resolve())
     for ckpt in args.ckpt:
         require_file(ckpt, "--ckpt")
     names = args.names or [Path(c).stem if Path(c).stem != "latest_model" else Path(c).parent.parent.name

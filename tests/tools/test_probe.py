@@ -82,7 +82,7 @@ def tiny_kitti(tmp_path_factory):
     return root
 
 
-def test_probe_command_scores_a_checkpoint_against_random_inits(tiny_kitti, tmp_path):
+def test_probe_command_scores_a_checkpoint_against_random_inits(tiny_kitti, tmp_path, monkeypatch):
     from easydict import EasyDict
     from pcdet_trail.config import cfg_from_yaml_file
     from pcdet_trail.datasets import build_dataloader
@@ -97,8 +97,9 @@ def test_probe_command_scores_a_checkpoint_against_random_inits(tiny_kitti, tmp_
     ckpt = tmp_path / "seed7.pth"
     torch.save({"model_state": model.state_dict()}, ckpt)
     out = tmp_path / "probe"
+    monkeypatch.chdir(tiny_kitti.parent)  # --data_path is relative to where the command runs (not to scripts/)
     results = probe.run(probe.parse_args(["--cfg_file", str(cfg_file), "--ckpt", str(ckpt), "--names", "seed 7",
-                                          "--random_inits", "1", "--data_path", str(tiny_kitti),
+                                          "--random_inits", "1", "--data_path", tiny_kitti.name,
                                           "--score_split", "train", "--out", str(out)]))
     assert list(results) == ["seed 7", "random init, seed 0"]
     ours, random_init = results["seed 7"]["Car_ap"], results["random init, seed 0"]["Car_ap"]
