@@ -7,8 +7,8 @@ Each `_tiny` cfg of `cfgs/kitti_models/` and `cfgs/waymo_models/` (the ones the 
 experiments use: OpenPCDet's modules and key names, smaller widths) on simulated frames of its dataset (simulator
 seed 0): the median forward of one frame in eval mode (batch 1, `torch.no_grad`, post-processing included), and
 the median training step (batch 2: forward, backward, clip, Adam step), one warm-up each left out. The ratio column
-divides by SECOND-tiny measured in the same invocation, so it survives other load on the machine better than the
-milliseconds do.
+divides by SECOND-tiny measured in the same invocation (first and again last, the mean of the two; both are in the
+JSON), so it survives other load on the machine better than the milliseconds do.
 """
 from __future__ import annotations
 
@@ -91,16 +91,26 @@ def train_ms(cfg_file: str, data: Path, data_format: str, steps: int) -> float:
     return 1000 * statistics.median(times[1:])
 
 
+def measure_one(name: str, work: Path, eval_frames: int, train_steps: int) -> Dict:
+    cfg_file, data_format, openpcdet = DETECTORS[name]
+    data = simulated(work / data_format, max(8, 2 * (train_steps + 1)), data_format)
+    row = {"cfg": cfg_file, "openpcdet_cfg": openpcdet, "dataset": data_format,
+           "eval_ms_per_frame": eval_ms(cfg_file, data, data_format, eval_frames),
+           "train_ms_per_step": train_ms(cfg_file, data, data_format, train_steps)}
+    print(f"[bench_detectors] {name}: eval {row['eval_ms_per_frame']:.0f} ms / frame, train "
+          f"{row['train_ms_per_step']:.0f} ms / step", flush=True)
+    return row
+
+
 def measure(names: List[str], work: Path, eval_frames: int, train_steps: int) -> Dict[str, Dict]:
-    rows = {}
-    for name in names:
-        cfg_file, data_format, openpcdet = DETECTORS[name]
-        data = simulated(work / data_format, max(8, 2 * (train_steps + 1)), data_format)
-        rows[name] = {"cfg": cfg_file, "openpcdet_cfg": openpcdet, "dataset": data_format,
-                      "eval_ms_per_frame": eval_ms(cfg_file, data, data_format, eval_frames),
-                      "train_ms_per_step": train_ms(cfg_file, data, data_format, train_steps)}
-        print(f"[bench_detectors] {name}: eval {rows[name]['eval_ms_per_frame']:.0f} ms / frame, train "
-              f"{rows[name]['train_ms_per_step']:.0f} ms / step", flush=True)
+    """Each detector once; the reference first and again last, its row the mean of the two (both kept), so a
+    change of load during the run shows up in the reference's own spread."""
+    rows = {name: measure_one(name, work, eval_frames, train_steps) for name in names}
+    if REFERENCE in rows and len(rows) > 1:
+        first, last = rows[REFERENCE], measure_one(REFERENCE, work, eval_frames, train_steps)
+        for key in ("eval_ms_per_frame", "train_ms_per_step"):
+            first[f"{key}_first_last"] = [first[key], last[key]]
+            first[key] = (first[key] + last[key]) / 2
     return rows
 
 
