@@ -233,3 +233,26 @@ def test_smoke_occupancy_mae_init_transfers_its_3d_backbone(tmp_path):
     state = torch.load(made[0] / "backbone.pth", map_location="cpu", weights_only=False)["model_state"]
     assert {k.split(".")[0] for k in state} == {"backbone_3d"}
     assert "OccupancyMAEPretrain" in (made[0] / "run.log").read_text()
+
+
+def test_fit_table_and_train_loss_end(tmp_path):
+    """The report's fit of mAP on the training loss at the end (exact for points on a line), and the runner's
+    reading of that loss from a run's scalars file (the mean of the last 10 % of the steps)."""
+    store = ResultStore(tmp_path)
+    for seed, (init, loss) in enumerate([("scratch", 1.0), ("scratch", 1.1), ("trail", 1.2), ("trail", 1.3)]):
+        spec = RunSpec("v2", init, 0.2, seed, seed)
+        store.write(spec, {**_record(spec, 0.0, 60.0 - 100.0 * (loss - 1.0)), "train_loss_end": loss})
+    text = report.build(store, "v2")
+    assert "correlation **-1.00**, -10.0 mAP per +0.1 of loss" in text
+    assert "| Scratch | 2 | 1.050 | 55.00 |" in text and "| TraIL-Det | 2 | 1.250 | 35.00 |" in text
+    from benchmarks.campaign.runner import Runner
+
+    runner = Runner.__new__(Runner)  # only run_dir is needed: work / runs / protocol / run_id
+    runner.work = tmp_path / "work"
+    spec = RunSpec("v2", "scratch", 0.2, 0, 0)
+    assert runner.train_loss_end(spec) is None
+    scalars = runner.run_dir(spec) / "tensorboard" / "scalars.jsonl"
+    scalars.parent.mkdir(parents=True)
+    scalars.write_text("".join(json.dumps({"tag": "train/loss", "step": i, "value": float(i)}) + "\n"
+                               for i in range(20)))
+    assert runner.train_loss_end(spec) == pytest.approx(18.5)  # steps 18 and 19

@@ -1,7 +1,7 @@
 """Evaluations added to finished runs whose folders are on this machine: the final and EMA weights with precise
-BatchNorm statistics (`final_pbn`, `ema_pbn`), the mean of the last K checkpoints' evaluations (`last<K>`) and the
-val-frame bootstrap of each evaluation. Each rewrites the run's
-result file (the record gains keys; nothing it held changes).
+BatchNorm statistics (`final_pbn`, `ema_pbn`), the mean of the last K checkpoints' evaluations (`last<K>`), the val-
+frame bootstrap of each evaluation, and (always) the training loss at the end (`train_loss_end`). Each rewrites the
+run's result file (the record gains keys; nothing it held changes).
 
     python -m benchmarks.campaign posthoc --protocol v2 --precise_bn --last_k 3 --bootstrap 50 [--commit]
 """
@@ -74,6 +74,17 @@ def add_bootstrap(runner: Runner, spec: RunSpec, record: Dict, replicates: int) 
     return changed
 
 
+def add_train_loss_end(runner: Runner, spec: RunSpec, record: Dict) -> bool:
+    """record['train_loss_end'] (`Runner.train_loss_end`) for a record written before the key existed."""
+    if "train_loss_end" in record:
+        return False
+    fit = runner.train_loss_end(spec)
+    if fit is None:
+        return False
+    record["train_loss_end"] = fit
+    return True
+
+
 def posthoc(runner: Runner, specs: List[RunSpec], last_k: int, bootstrap: int, on_change=None,
             precise_bn: bool = False) -> int:
     """Add what is asked to every finished run of `specs` found here; returns how many records changed."""
@@ -82,7 +93,8 @@ def posthoc(runner: Runner, specs: List[RunSpec], last_k: int, bootstrap: int, o
         record = runner.store.load(spec)
         if record is None or not Path(runner.run_dir(spec)).is_dir():
             continue
-        did = add_precise_bn(runner, spec, record) if precise_bn else False
+        did = add_train_loss_end(runner, spec, record)
+        did = (add_precise_bn(runner, spec, record) if precise_bn else False) or did
         did = (add_last_k(runner, spec, record, last_k) if last_k > 1 else False) or did
         did = (add_bootstrap(runner, spec, record, bootstrap) if bootstrap else False) or did
         if did:

@@ -162,6 +162,33 @@ def schedule_table(store: ResultStore, protocol: str) -> List[str]:
             "| steps | mean mAP | std | runs |", "|---:|---:|---:|---|"] + rows + [""]
 
 
+def fit_table(records: Sequence[Dict], readout: str) -> List[str]:
+    """How far each init's optimisation got (mean training loss over the last 10 % of the steps) beside its mAP,
+    and the fit of mAP on that loss over every run: a strong slope says the schedule stops while the runs are still
+    fitting, so the table ranks inits by how fast they train as much as by what they hold."""
+    runs = [(r["init"], r["train_loss_end"], value(r, readout)) for r in records
+            if r.get("train_loss_end") is not None and value(r, readout) is not None]
+    if len(runs) < 3:
+        return []
+    losses, maps = [x for _, x, _ in runs], [y for _, _, y in runs]
+    mx, my = stats.mean(losses), stats.mean(maps)
+    sxx = sum((x - mx) ** 2 for x in losses)
+    sxy = sum((x - mx) * (y - my) for x, y in zip(losses, maps))
+    syy = sum((y - my) ** 2 for y in maps)
+    if sxx == 0 or syy == 0:
+        return []
+    corr, slope = sxy / (sxx * syy) ** 0.5, sxy / sxx
+    lines = [f"Training loss at the end (mean of the last 10 % of the steps) against {WEIGHT_LABELS[readout]} mAP, "
+             f"{len(runs)} runs: correlation **{corr:+.2f}**, {slope * 0.1:+.1f} mAP per +0.1 of loss.", "",
+             "| init | runs | training loss at the end | mAP |", "|---|---:|---:|---:|"]
+    for init in INITS:
+        mine = [(x, y) for i, x, y in runs if i == init]
+        if mine:
+            lines.append(f"| {LABELS[init]} | {len(mine)} | {stats.mean([x for x, _ in mine]):.3f} | "
+                         f"{stats.mean([y for _, y in mine]):.2f} |")
+    return lines + [""]
+
+
 def build(store: ResultStore, protocol: str) -> str:
     records = store.records(protocol)
     p = PROTOCOLS.get(protocol)
@@ -183,6 +210,7 @@ def build(store: ResultStore, protocol: str) -> str:
         if table:
             md += table + [""]
     md += schedule_table(store, protocol)
+    md += fit_table(records, readout_of(protocol))
     return "\n".join(md) + "\n"
 
 

@@ -205,6 +205,7 @@ class Runner:
             raise SystemExit(f"campaign: error: {spec.run_id}: no {self.eval_dir(spec, 'final')}/result.txt after "
                              f"training (see {self.run_dir(spec) / 'run.log'})")
         command = ["python", *SEEDED_TRAIN, str(spec.nuisance_seed), "--", *[_portable(a, self.work) for a in args]]
+        fit = self.train_loss_end(spec)
         return {"schema": SCHEMA, "run_id": spec.run_id, "protocol": spec.protocol,
                 "protocol_settings": self.protocol.as_dict(), "init": spec.init, "ratio": spec.ratio,
                 "subset_seed": spec.subset_seed, "nuisance_seed": spec.nuisance_seed,
@@ -212,9 +213,25 @@ class Runner:
                                                               "sha256": _sha256(init)},
                 "init_fingerprint": self.inits.fingerprint(spec.init),
                 "labelled_frames": self.protocol.labelled_frames(spec.ratio), "metrics": metrics,
+                **({"train_loss_end": fit} if fit is not None else {}),
                 "command": cmd_text(command), "threads": self.threads,
                 "cfg_sha256": cfg_sha256(args), "wall_s": round(wall, 1),
                 "finished": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), **machine_facts()}
+
+
+    def train_loss_end(self, spec: RunSpec) -> Optional[float]:
+        """The mean training loss over the last 10 % of the run's steps (`train/loss` of its scalars file): how
+        far the optimisation got, beside how well it detects. None when the run's scalars are not here."""
+        from pcdet_trail.engine.tb_logger import read_scalars
+
+        path = self.run_dir(spec) / "tensorboard" / "scalars.jsonl"
+        if not path.is_file():
+            return None
+        losses = [value for _, value in read_scalars(path).get("train/loss", [])]
+        if not losses:
+            return None
+        tail = losses[-max(1, len(losses) // 10):]
+        return round(sum(tail) / len(tail), 4)
 
 
 @contextlib.contextmanager
