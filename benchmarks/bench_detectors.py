@@ -40,6 +40,8 @@ DETECTORS = {
     "CenterPoint": ("cfgs/waymo_models/centerpoint_tiny.yaml", "waymo", "waymo_models/centerpoint.yaml"),
     "CenterPoint + PV-RCNN stage 2": ("cfgs/waymo_models/pv_rcnn_with_centerhead_rpn_tiny.yaml", "waymo",
                                       "waymo_models/pv_rcnn_with_centerhead_rpn.yaml"),
+    "CenterPoint + PV-RCNN stage 2, KITTI (ours)": ("cfgs/kitti_models/pv_rcnn_centerhead_tiny.yaml", "kitti",
+                                                    "— (waymo_models/pv_rcnn_with_centerhead_rpn.yaml on KITTI)"),
     "CenterPoint + Voxel R-CNN stage 2 (dyn. voxels)": (
         "cfgs/waymo_models/voxel_rcnn_with_centerhead_dyn_voxel_tiny.yaml", "waymo",
         "waymo_models/voxel_rcnn_with_centerhead_dyn_voxel.yaml"),

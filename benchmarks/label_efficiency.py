@@ -14,7 +14,9 @@ on the Waymo-format set; the default, sized for a night on 2 cores) and, with `-
 `second pointrcnn`), PointRCNN (cfgs/kitti_models/pointrcnn_tiny.yaml + cfgs/trail_models/pointrcnn_tiny_kitti.yaml:
 4096 points, half widths; about half SECOND-tiny's cost per fine-tuning step on a CPU, a fifth per pre-training step);
 `--detectors parta2`: Part-A2-Anchor (cfgs/kitti_models/PartA2_tiny.yaml) from SECOND's pre-training cfg (its UNetV2's
-encoder is VoxelBackBone8x, key for key; the decoder starts at its initialisation), ~2x SECOND-tiny per step.
+encoder is VoxelBackBone8x, key for key; the decoder starts at its initialisation), ~2x SECOND-tiny per step;
+`--detectors centerpoint_2stage`: the two-stage CenterPoint (cfgs/kitti_models/pv_rcnn_centerhead_tiny.yaml, CenterHead +
+PV-RCNN's second stage) from the same pre-training, ~5x per step.
 The run list and a time estimate are printed first (`--dry_run` stops there).
 
 Schedule: every fine-tune takes the same number of optimiser steps (`--finetune_iters`, default 800) whatever the
@@ -86,6 +88,9 @@ DETECTORS = {
     # Part-A2-Anchor: SECOND's pre-training (VoxelBackBone8x = UNetV2's encoder, same keys; the decoder is new)
     "parta2": ("cfgs/kitti_models/PartA2_tiny.yaml", "cfgs/trail_models/second_tiny_kitti.yaml",
                "pcdet_trail/models/detectors/PartA2_net.py"),
+    # the two-stage CenterPoint on KITTI (CenterHead + PV-RCNN's second stage): SECOND's backbone chain
+    "centerpoint_2stage": ("cfgs/kitti_models/pv_rcnn_centerhead_tiny.yaml", "cfgs/trail_models/second_tiny_kitti.yaml",
+                           "pcdet_trail/models/detectors/pv_rcnn.py"),
 }
 # pre-training variant -> --set overrides of MODEL.TRAIL (None: fine-tune from scratch)
 VARIANTS: Dict[str, Optional[List[str]]] = {
@@ -112,11 +117,12 @@ VARIANTS: Dict[str, Optional[List[str]]] = {
 # Rough seconds per training step (batch 2) on 2 idle cores, for the time estimate printed before a run:
 # SECOND-tiny ~1 s (0.7 steps/s per job with --jobs 2); PointRCNN-tiny ~0.55 s (0.67-0.77 s per step per job at
 # 1 thread with --jobs 2 at benchmark size, 2026-12-18; the smoke run's 1.4 s was a loaded machine).
-SEC_PER_ITER = {"second": 1.0, "pointrcnn": 0.55, "parta2": 2.0}  # Part-A2-tiny: 2.0x SECOND-tiny (bench_detectors.py)
+# Part-A2-tiny ~2x SECOND-tiny, the KITTI two-stage CenterPoint ~5x (PV-RCNN-tiny's second stage; bench_detectors.py)
+SEC_PER_ITER = {"second": 1.0, "pointrcnn": 0.55, "parta2": 2.0, "centerpoint_2stage": 5.0}
 # pre-training steps (2 scenes = 4 views) at the fine-tuning voxels: SECOND-tiny 3.65 s at 1 thread with --jobs 2
 # (2026-12-18; 0.2 m voxels took 1.8-2.9 s), i.e. ~2.4 s of 2 idle cores; PointRCNN-tiny 0.74-0.80 s per job
 # at benchmark size (52-56 s per 70-step epoch), i.e. ~0.6 s
-PRETRAIN_SEC_PER_ITER = {"second": 2.4, "pointrcnn": 0.6, "parta2": 2.4}
+PRETRAIN_SEC_PER_ITER = {"second": 2.4, "pointrcnn": 0.6, "parta2": 2.4, "centerpoint_2stage": 2.4}
 CORES = os.cpu_count() or 1
 # throughput of 2 single-threaded jobs over one 2-thread job (the numba sparse kernels are serial)
 PARALLEL_SPEEDUP = 1.5
@@ -814,7 +820,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     p.add_argument("--ratios", type=float, nargs="+", default=None, help="default 0.2 0.5 1.0 (--smoke: 0.2 1.0)")
     p.add_argument("--detectors", nargs="+", default=None, choices=sorted(DETECTORS),
                    help="default second (a night); pointrcnn (the tiny cfg): ~2.5 h; parta2 (Part-A2-Anchor tiny, "
-                        "SECOND's pre-training): ~2x second")
+                        "SECOND's pre-training): ~2x second; centerpoint_2stage (CenterHead + PV-RCNN stage 2, "
+                        "SECOND's pre-training): ~5x second")
     p.add_argument("--ablations", nargs="*", default=list(ABLATION_VARIANTS), choices=list(ABLATION_VARIANTS),
                    help="Table-3 variants run at 20 %% (default all; none: --ablations)")
     p.add_argument("--ablation_detectors", nargs="*", default=["second"], choices=sorted(DETECTORS),

@@ -438,10 +438,15 @@ def test_an_extra_variant_runs_alone_with_its_overrides(tmp_path):
     assert "trail_ball256" not in le.parse_args(["--out", str(tmp_path)]).ablations  # not a Table-3 default
 
 
-def test_parta2_is_a_detector_of_the_driver_and_its_pretraining_builds_the_encoder(tmp_path):
-    """`--detectors parta2` fine-tunes Part-A2-Anchor (tiny) from SECOND's pre-training cfg: the driver lists its
-    runs, and the pre-training cfg it writes builds every tensor it shares with Part-A2's backbone at Part-A2's
-    shape (UNetV2's encoder; its decoder is new)."""
+UNET_DECODER = {"conv_up_t4", "conv_up_m4", "inv_conv4", "conv_up_t3", "conv_up_m3", "inv_conv3", "conv_up_t2",
+                "conv_up_m2", "inv_conv2", "conv_up_t1", "conv_up_m1", "conv5"}
+
+
+@pytest.mark.parametrize("detector,new_in_backbone", [("parta2", UNET_DECODER), ("centerpoint_2stage", set())])
+def test_table2_detectors_of_the_driver_take_secords_pretraining(tmp_path, detector, new_in_backbone):
+    """`--detectors parta2` (Part-A2-Anchor tiny) and `centerpoint_2stage` (CenterHead + PV-RCNN stage 2) fine-tune
+    from SECOND's pre-training cfg: the driver lists their runs, and the pre-training cfg it writes builds every
+    tensor it shares with their backbones at their shapes (Part-A2's UNetV2 also has a decoder, which is new)."""
     from easydict import EasyDict
 
     from pcdet_trail.config import cfg_from_yaml_file
@@ -449,9 +454,9 @@ def test_parta2_is_a_detector_of_the_driver_and_its_pretraining_builds_the_encod
     from pcdet_trail.datasets.synthetic import kitti_writer, sensor
     from pcdet_trail.models import build_network
 
-    bench = le.Benchmark(le.parse_args(["--out", str(tmp_path / "out"), "--dry_run", "--detectors", "parta2",
+    bench = le.Benchmark(le.parse_args(["--out", str(tmp_path / "out"), "--dry_run", "--detectors", detector,
                                         "--seeds", "0", "--ratios", "0.2", "--pretrain_data", "kitti"]))
-    assert [v for v, _, _ in bench.finetune_runs("parta2")] == list(le.MAIN_VARIANTS)
+    assert [v for v, _, _ in bench.finetune_runs(detector)] == list(le.MAIN_VARIANTS)
     root = tmp_path / "kitti"
     kitti_writer.write_dataset(root, 2, 0, seed=0, lidar=sensor.hdl64e(512), log=lambda *_: None)
 
@@ -463,7 +468,7 @@ def test_parta2_is_a_detector_of_the_driver_and_its_pretraining_builds_the_encod
                                          training=False)
         return build_network(cfg.MODEL, len(cfg.CLASS_NAMES), dataset).state_dict()
 
-    pre, ft = state(bench.pretrain_cfg("parta2")), state(REPO / le.DETECTORS["parta2"][0])
+    pre, ft = state(bench.pretrain_cfg(detector)), state(REPO / le.DETECTORS[detector][0])
     shared = [k for k in ft if k.startswith(("backbone_3d.", "backbone_2d.")) and k in pre]
     assert len(shared) == 120 and all(pre[k].shape == ft[k].shape for k in shared)
-    assert {k.split(".")[1] for k in ft if k.startswith("backbone_3d.") and k not in pre} >= {"conv_up_t4", "conv5"}
+    assert {k.split(".")[1] for k in ft if k.startswith("backbone_3d.") and k not in pre} == new_in_backbone

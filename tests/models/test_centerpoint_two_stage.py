@@ -188,3 +188,41 @@ def test_waymo_train_and_test_scripts_end_to_end(tmp_path):
     state, log = helpers.scripts_end_to_end(tmp_path, TINY, "waymo", extra_cfg=keypoints)
     assert "dense_head.heads_list.0.hm.1.weight" in state and "roi_head.shared_fc_layer.0.weight" in state
     assert "VEHICLE" in log and "recall_roi_0.3" in log
+
+
+# ------------------------------------------------------------------- the KITTI two-stage CenterPoint (ours)
+KITTI_TINY = "kitti_models/pv_rcnn_centerhead_tiny.yaml"
+KITTI_PCR = [0.0, -12.8, -3.0, 25.6, 12.8, 1.0]
+KITTI_BOXES = [[[8.0, 1.0, -0.9, 3.9, 1.6, 1.56, 0.3, 1], [15.0, -3.0, -0.85, 0.8, 0.6, 1.73, 1.2, 2]],
+               [[12.0, -1.5, -0.9, 4.2, 1.7, 1.5, -0.4, 1], [0.0] * 8]]
+
+
+def test_kitti_two_stage_centerpoint_is_pv_rcnn_tiny_with_a_center_head():
+    """Its keys are PV-RCNN-tiny's outside the first stage (so SECOND-tiny's pre-training fits it the same way) and
+    the Waymo two-stage CenterPoint's CenterHead keys for three classes; it trains (the loss falls) and predicts
+    KITTI's labels."""
+    cfg = helpers.load_cfg(KITTI_TINY)
+    cfg.DATA_CONFIG.POINT_CLOUD_RANGE = KITTI_PCR
+    cfg.MODEL.PFE.NUM_KEYPOINTS = 256
+    cfg.MODEL.ROI_HEAD.TARGET_CONFIG.ROI_PER_IMAGE = 32
+    cfg.MODEL.DENSE_HEAD.POST_PROCESSING.NMS_CONFIG.NMS_POST_MAXSIZE = 32
+    model = helpers.build(cfg, KITTI_PCR, seed=1)
+    assert [type(m).__name__ for m in model.module_list] == [
+        "MeanVFE", "VoxelBackBone8x", "HeightCompression", "VoxelSetAbstraction", "BaseBEVBackbone", "CenterHead",
+        "PointHeadSimple", "PVRCNNHead"]
+    pv = helpers.build(helpers.load_cfg("kitti_models/pv_rcnn_tiny.yaml"), KITTI_PCR).state_dict()
+    ours = model.state_dict()
+    assert {k: v.shape for k, v in ours.items() if not k.startswith("dense_head.")} == \
+        {k: v.shape for k, v in pv.items() if not k.startswith("dense_head.")}
+    waymo = helpers.build(helpers.load_cfg(TINY)).state_dict()
+    assert [k for k in ours if k.startswith("dense_head.")] == [k for k in waymo if k.startswith("dense_head.")]
+    batch = helpers.synthetic_batch(cfg, KITTI_PCR, KITTI_BOXES, seed=1)
+    losses = helpers.train_steps(model, batch, steps=6)
+    assert np.isfinite(losses).all() and np.mean(losses[-2:]) < 0.7 * np.mean(losses[:2]), losses
+    model.eval()
+    with torch.no_grad():
+        pred_dicts, _ = model(helpers.fresh(batch))
+    # label 0: a zero RoI that pads a frame with fewer CenterHead boxes than the batch's most, refined and kept as
+    # OpenPCDet's CenterHead.reorder_rois_for_refining + post_processing do (kept equal to OpenPCDet)
+    labels = [set(d["pred_labels"].tolist()) for d in pred_dicts]
+    assert len(pred_dicts) == 2 and all(x <= {0, 1, 2, 3} for x in labels) and any(x & {1, 2, 3} for x in labels)
