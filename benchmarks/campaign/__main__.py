@@ -26,6 +26,16 @@ from benchmarks.campaign.runner import REPO, Runner
 from benchmarks.campaign.store import DEFAULT_RESULTS, ResultStore, spec_of
 
 
+def precision_line() -> str:
+    """Which arithmetic the fine-tunings run in, and why (issue 36: bf16 stays opt-in until measured)."""
+    from pcdet_trail.utils.cpu_features import bf16_support
+
+    support = bf16_support()
+    cpu = (f"this CPU has {', '.join(support.flags)}" if support.supported
+           else f"this CPU has no {support.missing}")
+    return (f"float32 (bf16 autocast stays opt-in until its accuracy is measured on the protocol; {cpu})")
+
+
 def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m benchmarks.campaign", description=__doc__.split("\n\n")[0])
     p.add_argument("action", choices=("run", "list", "report", "posthoc"))
@@ -92,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
     todo = [s for s in plan if not store.has(s)]
     if args.max_runs is not None:
         todo = todo[:args.max_runs]
-    print(f"[campaign] {args.plan} on {args.protocol}: {len(todo)} runs to go", flush=True)
+    print(f"[campaign] {args.plan} on {args.protocol}: {len(todo)} runs to go; {precision_line()}", flush=True)
     lock, counter = threading.Lock(), iter(range(1, len(todo) + 1))
 
     def one(spec: RunSpec) -> None:
