@@ -257,3 +257,18 @@ def test_fit_table_and_train_loss_end(tmp_path):
     scalars.write_text("".join(json.dumps({"tag": "train/loss", "step": i, "value": float(i)}) + "\n"
                                for i in range(20)))
     assert runner.train_loss_end(spec) == pytest.approx(18.5)  # steps 18 and 19
+
+
+def test_a_protocols_extra_sets_reach_every_fine_tuning():
+    """v2_lrs03 = v2 with the backbones at 0.3x the LR (OPTIMIZATION.LR_SCALE), for every init; v2 adds nothing."""
+    from benchmarks.campaign.protocols import PROTOCOLS
+    from benchmarks.campaign.runner import Runner
+
+    def sets(protocol):
+        runner = Runner.__new__(Runner)
+        runner.protocol = PROTOCOLS[protocol]
+        return runner.finetune_sets(RunSpec(protocol, "trail", 0.2, 1, 1), Path("data"))
+
+    assert sets("v2_lrs03")[-2:] == ["OPTIMIZATION.LR_SCALE", "backbone_3d:0.3,backbone_2d:0.3"]
+    assert "OPTIMIZATION.LR_SCALE" not in sets("v2") and sets("v2") == sets("v2_lrs03")[:-2]
+    assert PROTOCOLS["v2_lrs03"].finetune_iters == PROTOCOLS["v2"].finetune_iters

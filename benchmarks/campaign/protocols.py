@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Dict
+from typing import Dict, Tuple
 
 
 @dataclass(frozen=True)
@@ -26,6 +26,7 @@ class Protocol:
     pretrain_seed: int = 7
     pretrain_iters: int = 400  # steps of the supervised positive control's training
     detector_cfg: str = "cfgs/kitti_models/second_tiny.yaml"
+    finetune_sets: Tuple[str, ...] = ()  # extra --set pairs of every fine-tuning (e.g. a backbone LR scale)
 
     @property
     def train_frames(self) -> int:
@@ -65,6 +66,11 @@ PROTOCOLS: Dict[str, Protocol] = {
     "v2_s800": Protocol("v2_s800", "protocol v2 with 800 steps", kitti_frames=400, finetune_iters=800),
     # scratch rose 53 -> 80 mAP from 400 to 800 steps (BENCHMARKS.md): where does it stop?
     "v2_s1600": Protocol("v2_s1600", "protocol v2 with 1600 steps", kitti_frames=400, finetune_iters=1600),
+    # fine-tuning moves every backbone by about its own norm in 400 steps, the pre-trained ones most
+    # (benchmarks/finetune_drift.py): the same runs with both backbones at 0.3x the LR, scratch's included
+    "v2_lrs03": Protocol("v2_lrs03", "protocol v2 with the backbones at 0.3x the LR", kitti_frames=400,
+                         finetune_iters=400,
+                         finetune_sets=("OPTIMIZATION.LR_SCALE", "backbone_3d:0.3,backbone_2d:0.3")),
     # tiny sizes for the tests and `--smoke`: checks the pipeline in minutes
     "smoke": Protocol("smoke", "8 simulated frames, 4 steps", kitti_frames=8, finetune_iters=4, pretrain_frames=8,
                       pretrain_iters=4, kept_checkpoints=2, precise_bn_passes=1),

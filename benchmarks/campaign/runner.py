@@ -112,7 +112,7 @@ class Runner:
     def finetune_sets(self, spec: RunSpec, data: Path) -> List[str]:
         return ["DATA_CONFIG.DATA_PATH", str(data), "DATA_CONFIG.LABEL_RATIO", f"{spec.ratio:g}",
                 "DATA_CONFIG.LABEL_RATIO_SEED", str(spec.subset_seed),
-                "OPTIMIZATION.EMA_DECAY", f"{self.protocol.ema_decay:g}"]
+                "OPTIMIZATION.EMA_DECAY", f"{self.protocol.ema_decay:g}", *self.protocol.finetune_sets]
 
     def train_args(self, spec: RunSpec, data: Path, init: Optional[Path]) -> List[str]:
         p = self.protocol
