@@ -10,6 +10,7 @@ from easydict import EasyDict
 from pcdet_trail.config import cfg_from_yaml_file
 from pcdet_trail.models import build_network, detectors
 from pcdet_trail.ops.voxel import PointToVoxel
+from box_scenes import surface_points
 
 REFERENCE_CFGS = ["cfgs/kitti_models/second.yaml", "cfgs/waymo_models/centerpoint.yaml",
                   "cfgs/waymo_models/centerpoint_without_resnet.yaml"]
@@ -82,17 +83,6 @@ def _tiny_model(cfg, seed=0):
     return build_network(cfg.MODEL, len(cfg.CLASS_NAMES), _dataset_for(cfg, TINY_PCR, TINY_VOXEL))
 
 
-def _surface_points(box, n, gen):
-    """n points on the 4 side faces and the top of a (7,) box, plus intensity."""
-    u = gen.uniform(-0.5, 0.5, size=(n, 3))
-    face = gen.integers(0, 5, size=n)
-    u[face == 0, 0], u[face == 1, 0], u[face == 2, 1], u[face == 3, 1], u[face == 4, 2] = 0.5, -0.5, 0.5, -0.5, 0.5
-    local = u * box[3:6]
-    c, s = np.cos(box[6]), np.sin(box[6])
-    xyz = np.stack([local[:, 0] * c - local[:, 1] * s, local[:, 0] * s + local[:, 1] * c, local[:, 2]], 1) + box[:3]
-    return np.concatenate([xyz, gen.uniform(0, 1, size=(n, 1))], axis=1)
-
-
 def _synthetic_batch(boxes_per_sample, seed=0, ground_z=-1.7):
     """A collated batch (as the dataloader + load_data_to_gpu give it) of box-surface and ground points."""
     gen = np.random.default_rng(seed)
@@ -103,7 +93,7 @@ def _synthetic_batch(boxes_per_sample, seed=0, ground_z=-1.7):
     for b, boxes in enumerate(boxes_per_sample):
         ground = np.stack([gen.uniform(0, 12.8, 1500), gen.uniform(-6.4, 6.4, 1500),
                            np.full(1500, ground_z), gen.uniform(0, 1, 1500)], axis=1)
-        pts = np.concatenate([ground] + [_surface_points(np.asarray(box[:7]), 400, gen) for box in boxes])
+        pts = np.concatenate([ground] + [surface_points(np.asarray(box[:7]), 400, gen) for box in boxes])
         v, c, n = voxel_gen(torch.from_numpy(pts.astype(np.float32)))
         voxels.append(v)
         coords.append(torch.cat([torch.full((len(c), 1), b, dtype=torch.int32), c], dim=1))
