@@ -47,7 +47,7 @@ def test_instrument_plan_interleaves_controls_and_noise_without_repeats():
         build_plan("main", "v2", [0], inits=["nope"])
 
 
-def _record(spec: RunSpec, final: float, ema: float, cpu: str = "cpu A", **ap) -> dict:
+def _record(spec: RunSpec, final: float, ema: float, cpu: str = "cpu A", flags=None, **ap) -> dict:
     def metrics(v):
         return {"mAP_3d_R40": v, "mAP_3d_R11": v, "ap": {c: {"3d_R40": [v, ap.get(c, v), v]} for c in
                                                          ("Car", "Pedestrian", "Cyclist")}}
@@ -55,7 +55,8 @@ def _record(spec: RunSpec, final: float, ema: float, cpu: str = "cpu A", **ap) -
             "subset_seed": spec.subset_seed, "nuisance_seed": spec.nuisance_seed,
             "metrics": {"final": metrics(final), "ema": metrics(ema), "final_pbn": metrics(ema)},
             "command": "python ...",
-            "cfg_sha256": "0" * 64, "cpu": cpu, "torch": "2.13.0", "threads": 1, "wall_s": 1.0}
+            "cfg_sha256": "0" * 64, "cpu": cpu, "torch": "2.13.0", "threads": 1, "wall_s": 1.0,
+            **({"cpu_flags": flags} if flags is not None else {})}
 
 
 def test_store_round_trip_and_clear_errors(tmp_path):
@@ -234,6 +235,34 @@ def test_smoke_occupancy_mae_init_transfers_its_3d_backbone(tmp_path):
     state = torch.load(made[0] / "backbone.pth", map_location="cpu", weights_only=False)["model_state"]
     assert {k.split(".")[0] for k in state} == {"backbone_3d"}
     assert "OccupancyMAEPretrain" in (made[0] / "run.log").read_text()
+
+
+def test_pairs_span_one_machine_only(tmp_path):
+    """One CPU model name covers VMs with and without AVX-512: a seed's pair is kept only when both runs share the
+    model and the ISA, and the tables say how many pairs were left out."""
+    store = ResultStore(tmp_path)
+    avx2, avx512 = ["avx2"], ["avx2", "avx512_bf16", "avx512f"]
+    runs = [("scratch", 0, 10.0, avx2), ("random_reseed", 0, 11.0, avx2),
+            ("scratch", 1, 12.0, avx2), ("random_reseed", 1, 30.0, avx512),  # a cross-machine pair: left out
+            ("scratch", 2, 14.0, avx512), ("random_reseed", 2, 13.0, avx512)]
+    for init, seed, v, flags in runs:
+        spec = RunSpec("v2", init, 0.2, seed, seed)
+        store.write(spec, _record(spec, v, v, cpu="AMD EPYC", flags=flags))
+    records = store.records("v2")
+    assert report.machine(records[0]) in ("AMD EPYC [avx2]", "AMD EPYC [avx512_bf16]")
+    assert report.machines(records) == "AMD EPYC [avx2], AMD EPYC [avx512_bf16]"
+    assert report.machine({"cpu": "old"}) == "old"  # records written before cpu_flags existed
+    p = report.paired_runs(report.select(records, "random_reseed", 0.2), report.select(records, "scratch", 0.2),
+                           "final_pbn")
+    assert p["n"] == 2 and p["cross_machine"] == 1 and p["mean"] == pytest.approx(0.0)  # +1 and -1
+    assert "1 pair across machines left out" in report.format_pair(p)
+    text = report.build(store, "v2")
+    assert "paired std **1.41** mAP" in text and "each pair on one machine" in text
+    neg = next(line for line in text.splitlines() if line.startswith("| Negative control"))
+    assert "(n=2, above in 1) (1 pair across machines left out)" in neg
+    only_cross = report.paired_runs(report.select(records, "random_reseed", 0.2)[1:2],
+                                    report.select(records, "scratch", 0.2), "final_pbn")
+    assert only_cross["n"] == 0 and report.format_pair(only_cross).startswith("n/a (1 pair")
 
 
 def test_fit_table_and_train_loss_end(tmp_path):

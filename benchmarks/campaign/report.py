@@ -7,7 +7,9 @@
   the share of the positive control's gain an init recovers (scratch 0 %, supervised 100 %).
 * Power: the paired std of two inits that must be equal (scratch against the re-seeded random init), and what
   it lets N seeds resolve.
-Runs of different CPUs are never pooled silently: each table names the CPUs behind it.
+Runs of different CPUs are never pooled silently: each table names the machines behind it (CPU model and
+vector ISA, since one model name covers VMs with and without AVX-512), and a paired difference only pairs two runs
+of one machine: the same seed on another ISA rounds differently, and the pair would carry that noise too.
 """
 from __future__ import annotations
 
@@ -62,6 +64,44 @@ def select(records: Sequence[Dict], init: str, ratio: float, subset: Optional[in
     return out
 
 
+def machine(record: Dict) -> str:
+    """The run's machine as far as its numerics go: CPU model and vector ISA (records without flags: model only)."""
+    flags = record.get("cpu_flags")
+    if not flags:
+        return record["cpu"]
+    isa = "avx512_bf16" if "avx512_bf16" in flags else "avx512" if "avx512f" in flags else \
+        "avx2" if "avx2" in flags else "no avx2"
+    return f"{record['cpu']} [{isa}]"
+
+
+def machines(records: Sequence[Dict]) -> str:
+    return ", ".join(sorted({machine(r) for r in records})) or "none"
+
+
+def paired_runs(first: Sequence[Dict], second: Sequence[Dict], weights: str) -> Optional[Dict]:
+    """first - second over the seeds (k, k) both ran on one machine (`stats.paired`), with `cross_machine`: the
+    seeds both ran, but on two machines, left out. None when no seed is shared."""
+    a = {r["subset_seed"]: r for r in first if r["subset_seed"] == r["nuisance_seed"] and value(r, weights) is not None}
+    b = {r["subset_seed"]: r for r in second if r["subset_seed"] == r["nuisance_seed"] and value(r, weights) is not None}
+    shared = sorted(set(a) & set(b))
+    if not shared:
+        return None
+    same = [k for k in shared if machine(a[k]) == machine(b[k])]
+    out = stats.paired({k: value(a[k], weights) for k in same}, {k: value(b[k], weights) for k in same}) or {"n": 0}
+    out["cross_machine"] = len(shared) - len(same)
+    return out
+
+
+def format_pair(p: Optional[Dict]) -> str:
+    """`stats.format_paired`, saying how many cross-machine pairs were left out."""
+    if p is None:
+        return "n/a"
+    text = "n/a" if p["n"] == 0 else stats.format_paired(p)
+    if p.get("cross_machine"):
+        text += f" ({p['cross_machine']} pair{'s' if p['cross_machine'] > 1 else ''} across machines left out)"
+    return text
+
+
 def by_seed(records: Sequence[Dict], weights: str) -> Dict[int, float]:
     """{k: value} for runs at seeds (k, k)."""
     return {r["subset_seed"]: value(r, weights) for r in records
@@ -100,8 +140,7 @@ def noise_table(records: Sequence[Dict]) -> List[str]:
 
 def equal_init_pairs(records: Sequence[Dict], weights: str) -> Optional[Dict]:
     """Scratch against the re-seeded random init, paired by seed: two inits that must be equal."""
-    return stats.paired(by_seed(select(records, "random_reseed", 0.2), weights),
-                        by_seed(select(records, "scratch", 0.2), weights))
+    return paired_runs(select(records, "random_reseed", 0.2), select(records, "scratch", 0.2), weights)
 
 
 def init_table(records: Sequence[Dict], ratio: float, readout: str) -> List[str]:
@@ -112,8 +151,8 @@ def init_table(records: Sequence[Dict], ratio: float, readout: str) -> List[str]
     md = [f"| init ({ratio:.0%} labels) | " + " | ".join(f"mAP, {WEIGHT_LABELS[w]}" for w in shown)
           + f" | − scratch ({WEIGHT_LABELS[readout]}), paired by seed | share of the positive control's gain |",
           "|---|" + "---:|" * len(shown) + "---|---:|"]
-    scratch = by_seed(select(records, "scratch", ratio), readout)
-    positive = stats.paired(by_seed(select(records, "supervised", ratio), readout), scratch)
+    scratch = select(records, "scratch", ratio)
+    positive = paired_runs(select(records, "supervised", ratio), scratch, readout)
     for init in inits:
         runs = select(records, init, ratio, same_seeds=True)
         cells = []
@@ -121,12 +160,12 @@ def init_table(records: Sequence[Dict], ratio: float, readout: str) -> List[str]
             vals = [value(r, w) for r in runs if value(r, w) is not None]
             cells.append(f"{_fmt(stats.mean(vals))} ± {_fmt(stats.std(vals))} (n={len(vals)})" if len(vals) > 1
                          else f"{_fmt(stats.mean(vals))} (n={len(vals)})")
-        diff = None if init == "scratch" else stats.paired(by_seed(runs, readout), scratch)
+        diff = None if init == "scratch" else paired_runs(runs, scratch, readout)
         share = "0 %" if init == "scratch" else "n/a"
-        if diff is not None and positive is not None and positive["mean"] > 0:
+        if diff and diff["n"] and positive and positive["n"] and positive["mean"] > 0:
             share = f"{100 * diff['mean'] / positive['mean']:.0f} %"
         md.append(f"| {LABELS.get(init, init)} | " + " | ".join(cells) + " | "
-                  + ("—" if init == "scratch" else stats.format_paired(diff)) + f" | {share} |")
+                  + ("—" if init == "scratch" else format_pair(diff)) + f" | {share} |")
     return md
 
 
@@ -134,11 +173,10 @@ def power_lines(records: Sequence[Dict], protocol: str) -> List[str]:
     out = []
     for weights in present(records):
         p = equal_init_pairs(records, weights)
-        if p is None or p["std"] is None:
+        if p is None or p.get("std") is None:
             continue
-        cpus = sorted({r["cpu"] for r in records})
         out.append(f"- {WEIGHT_LABELS[weights]}: paired std **{p['std']:.2f}** mAP between scratch and the re-seeded "
-                   f"random init (n={p['n']} seeds, {', '.join(cpus)}): protocol {protocol} resolves "
+                   f"random init (n={p['n']} seeds, each pair on one machine; {machines(records)}): protocol {protocol} resolves "
                    f"±{stats.resolvable(p['std'], 5):.2f} mAP with 5 seeds and ±{stats.resolvable(p['std'], 10):.2f} "
                    f"with 10 (2 standard errors); a +1 mAP effect needs {stats.seeds_needed(p['std'], 1.0)} seeds.")
     return out
@@ -192,11 +230,12 @@ def fit_table(records: Sequence[Dict], readout: str) -> List[str]:
 def build(store: ResultStore, protocol: str) -> str:
     records = store.records(protocol)
     p = PROTOCOLS.get(protocol)
-    cpus = sorted({f"{r['cpu']} (torch {r['torch']}, {r['threads']} thread)" for r in records})
+    cpus = sorted({f"{machine(r)} (torch {r['torch']}, {r['threads']} thread)" for r in records})
     where = store.root / protocol
     where = where.relative_to(REPO) if where.is_relative_to(REPO) else where
     md = [f"### Protocol {protocol}: {p.summary if p else ''}", "",
-          f"{len(records)} result files in `{where}`; CPUs: {'; '.join(cpus) or 'none'}. "
+          f"{len(records)} result files in `{where}`; machines: {'; '.join(cpus) or 'none'} (means pool them; "
+          "paired differences pair runs of one machine only). "
           "Moderate mAP = 3D AP R40 over Car / Pedestrian / Cyclist on the val half; the protocol's read-out: "
           f"{WEIGHT_LABELS[readout_of(protocol)]}.", ""]
     if not records:
@@ -254,21 +293,21 @@ def headline(store: ResultStore, protocol: str = "v2", ratio: float = 0.2) -> Li
     if not records:
         return [f"Protocol {protocol} of the benchmark has no finished runs in {store.root / protocol} yet.",
                 "One run is not the result: runs of the same settings spread by several mAP (BENCHMARKS.md)."]
-    cpus = sorted({r["cpu"] for r in records})
     readout = readout_of(protocol)
     lines = [f"The benchmark's protocol {protocol} ({PROTOCOLS[protocol].summary}, {ratio:.0%} labels, "
-             f"{WEIGHT_LABELS[readout]}; {len(records)} runs on {', '.join(cpus)}):"]
-    scratch = by_seed(select(records, "scratch", ratio), readout)
+             f"{WEIGHT_LABELS[readout]}; {len(records)} runs on {machines(records)}):"]
+    scratch_runs = select(records, "scratch", ratio)
+    scratch = by_seed(scratch_runs, readout)
     if scratch:
         lines.append(f"  scratch {stats.mean(list(scratch.values())):.2f} moderate mAP over {len(scratch)} seeds")
     for init in INITS[1:]:
-        diff = stats.paired(by_seed(select(records, init, ratio), readout), scratch)
+        diff = paired_runs(select(records, init, ratio), scratch_runs, readout)
         if diff is not None:
-            lines.append(f"  {LABELS[init]} − scratch: {stats.format_paired(diff)}")
-    if stats.paired(by_seed(select(records, "trail", ratio), readout), scratch) is None:
+            lines.append(f"  {LABELS[init]} − scratch: {format_pair(diff)}")
+    if not (paired_runs(select(records, "trail", ratio), scratch_runs, readout) or {}).get("n"):
         lines.append(f"  TraIL-Det has not been measured on protocol {protocol} yet: no gain of it is established.")
     equal = equal_init_pairs(records, readout)
-    if equal is not None and equal["std"] is not None:
+    if equal is not None and equal.get("std") is not None:
         lines.append(f"One run is not the result: two inits that must be equal differ by {equal['std']:.2f} mAP "
                      f"(paired std over {equal['n']} seeds) on this protocol.")
     else:
@@ -283,7 +322,7 @@ def readme_rows(store: ResultStore, protocol: str = "v2", ratio: float = 0.2) ->
     """The README's results rows: each init's mean (the protocol's read-out) and its paired difference to scratch."""
     records = store.records(protocol) if (store.root / protocol).is_dir() else []
     readout = readout_of(protocol)
-    scratch = by_seed(select(records, "scratch", ratio), readout)
+    scratch = select(records, "scratch", ratio)
     rows = []
     for init in INITS:
         runs = by_seed(select(records, init, ratio), readout)
@@ -291,7 +330,7 @@ def readme_rows(store: ResultStore, protocol: str = "v2", ratio: float = 0.2) ->
             continue
         vals = list(runs.values())
         level = f"{stats.mean(vals):.2f}" + (f" ± {stats.std(vals):.2f}" if len(vals) > 1 else "")
-        diff = "—" if init == "scratch" else stats.format_paired(stats.paired(runs, scratch))
+        diff = "—" if init == "scratch" else format_pair(paired_runs(select(records, init, ratio), scratch, readout))
         rows.append(f"| {LABELS[init]} | {level} | {diff} | {len(vals)} |")
     return rows
 
