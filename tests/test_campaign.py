@@ -14,7 +14,7 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from benchmarks.campaign import report, stats  # noqa: E402
+from benchmarks.campaign import report, runner, stats  # noqa: E402
 from benchmarks.campaign.__main__ import main as campaign_main  # noqa: E402
 from benchmarks.campaign.plan import RunSpec, build_plan  # noqa: E402
 from benchmarks.campaign.protocols import PROTOCOLS, get_protocol  # noqa: E402
@@ -150,6 +150,7 @@ def test_smoke_campaign_end_to_end_and_resume(tmp_path, capsys):
         assert record["metrics"]["final"]["bootstrap"]["replicates"] == 2
         assert "<work>" in record["command"] and str(work) not in record["command"]
         assert "OPTIMIZATION.EMA_DECAY 0.99" in record["command"]
+        assert record["code_version"] == runner.code_version()  # the commit the run trained with
     assert len({r["cfg_sha256"] for r in records}) == 1  # same cfg, the init is an argument
     assert records[0]["init_checkpoint"]["sha256"] != records[2]["init_checkpoint"]["sha256"]
     ema_ckpt = work / "runs" / "smoke" / "second_scratch_r20_sub0_nui0" / "ema" / "checkpoint_epoch_4.pth"

@@ -69,6 +69,17 @@ def machine_facts() -> Dict:
             "python": platform.python_version()}
 
 
+def code_version(repo: Path = REPO) -> str:
+    """The checkout's commit, `+uncommitted` when tracked files differ from it: two runs of one seed agree bit for
+    bit only on one machine *and* one code version (a change that moves float32 rounding moves the run)."""
+    head = subprocess.run(["git", "-C", str(repo), "rev-parse", "--short=10", "HEAD"], capture_output=True, text=True)
+    if head.returncode != 0:
+        return "unknown (not a git checkout)"
+    dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
+                           capture_output=True, text=True).stdout.strip()
+    return head.stdout.strip() + ("+uncommitted" if dirty else "")
+
+
 def moderate_maps(result_text: str) -> Dict:
     """{'mAP_3d_R40', 'mAP_3d_R11' (moderate, over Car / Pedestrian / Cyclist), 'ap': {cls: {metric_R: [e, m, h]}}}."""
     from pcdet_trail.engine.eval_utils import moderate_map, parse_kitti_result_str
@@ -181,9 +192,14 @@ class Runner:
         init = self.inits.make(spec)
         args = self.train_args(spec, data, init)
         wall = 0.0
+        code_file = self.run_dir(spec) / "code_version.txt"  # the code the training started with (kept on resume)
+        if not code_file.is_file():
+            code_file.parent.mkdir(parents=True, exist_ok=True)
+            code_file.write_text(code_version() + "\n")
         if not (self.eval_dir(spec, "final") / "result.txt").is_file():
             wall = self.seeded_train(spec.nuisance_seed, args, self.run_dir(spec) / "run.log")
         record = self.record(spec, args, init, wall)
+        record["code_version"] = code_file.read_text().strip()
         self.store.write(spec, record)
         return record
 
