@@ -34,6 +34,7 @@ OPTIONAL_KEYS = {
     "OPTIMIZATION.FIND_UNUSED_PARAMETERS": False,
     "OPTIMIZATION.EMA_DECAY": 0.0,  # a weight average saved beside each checkpoint (engine/ema.py); 0: off
     "OPTIMIZATION.LR_SCALE": {},
+    "OPTIMIZATION.USE_AMP": False,  # as --use_amp (engine/amp.py): bf16 autocast on CPUs with AVX512-BF16 / AMX
     "MODEL.BACKBONE_2D.CHANNELS_LAST": False,  # True: channels_last BEV convs in float32 too (base_bev_backbone.py)  # --set OPTIMIZATION.LR_SCALE backbone_3d:0.1,backbone_2d:0.1
     "MODEL.TRAIL.ENCODER": "mae",  # TraIL-Det cfgs older than the key: --set MODEL.TRAIL.ENCODER proposalcontrast
     "MODEL.TRAIL.DESCRIPTOR.POINTS": "cloud",  # what the TraIL is computed over (trail_pretrain.py)

@@ -266,6 +266,39 @@ def test_pairs_span_one_machine_only(tmp_path):
     assert only_cross["n"] == 0 and report.format_pair(only_cross).startswith("n/a (1 pair")
 
 
+def test_precision_table_pairs_bf16_with_float32(tmp_path):
+    """v2_s800_bf16 is v2_s800 plus OPTIMIZATION.USE_AMP; the v2_s800 report pairs its runs with it by seed."""
+    from benchmarks.campaign.protocols import PRECISION_SIBLING
+
+    assert PRECISION_SIBLING["v2_s800"] == "v2_s800_bf16"
+    bf16 = get_protocol("v2_s800_bf16")
+    assert bf16.finetune_sets == ("OPTIMIZATION.USE_AMP", "True")
+    assert {k: v for k, v in bf16.as_dict().items() if k not in ("name", "summary", "finetune_sets")} == \
+        {k: v for k, v in get_protocol("v2_s800").as_dict().items() if k not in ("name", "summary", "finetune_sets")}
+    store = ResultStore(tmp_path)
+    assert report.precision_table(store, "v2_s800") == []
+    for protocol, seed, v, wall in (("v2_s800", 0, 80.0, 900.0), ("v2_s800", 1, 78.0, 900.0),
+                                    ("v2_s800_bf16", 0, 79.0, 600.0), ("v2_s800_bf16", 1, 78.5, 600.0)):
+        spec = RunSpec(protocol, "scratch", 0.2, seed, seed)
+        record = _record(spec, v, v)
+        record["wall_s"] = wall
+        store.write(spec, record)
+    table = "\n".join(report.precision_table(store, "v2_s800"))
+    assert "| Scratch | -0.25 ± 0.75 SE" in table and "(n=2, above in 1)" in table and "| 1.50x |" in table
+    assert "bf16 (`v2_s800_bf16`)" in report.build(store, "v2_s800")
+
+
+def test_use_amp_is_a_settable_cfg_key():
+    from easydict import EasyDict
+
+    from pcdet_trail.config import cfg_from_list, cfg_from_yaml_file
+
+    cfg = cfg_from_yaml_file(str(Path(__file__).resolve().parents[1] / "cfgs/kitti_models/second_tiny.yaml"),
+                             EasyDict())
+    cfg_from_list(["OPTIMIZATION.USE_AMP", "True"], cfg)
+    assert cfg.OPTIMIZATION.USE_AMP is True
+
+
 def test_fit_table_and_train_loss_end(tmp_path):
     """The report's fit of mAP on the training loss at the end (exact for points on a line), and the runner's
     reading of that loss from a run's scalars file (the mean of the last 10 % of the steps)."""

@@ -71,11 +71,17 @@ PROTOCOLS: Dict[str, Protocol] = {
     "v2_lrs03": Protocol("v2_lrs03", "protocol v2 with the backbones at 0.3x the LR", kitti_frames=400,
                          finetune_iters=400,
                          finetune_sets=("OPTIMIZATION.LR_SCALE", "backbone_3d:0.3,backbone_2d:0.3")),
+    # issue 36 item 3: the v3 runs fine-tuned (and evaluated) under the engine's bf16 autocast, where the CPU has
+    # AVX512-BF16 or AMX; paired with v2_s800 by seed on one machine, bf16 may become the default once it sits
+    # within the protocol's noise
+    "v2_s800_bf16": Protocol("v2_s800_bf16", "protocol v2 with 800 steps, in bf16 (OPTIMIZATION.USE_AMP)",
+                             kitti_frames=400, finetune_iters=800, finetune_sets=("OPTIMIZATION.USE_AMP", "True")),
     # tiny sizes for the tests and `--smoke`: checks the pipeline in minutes
     "smoke": Protocol("smoke", "8 simulated frames, 4 steps", kitti_frames=8, finetune_iters=4, pretrain_frames=8,
                       pretrain_iters=4, kept_checkpoints=2, precise_bn_passes=1),
 }
 DEFAULT_PROTOCOL = "v2"
+PRECISION_SIBLING = {"v2_s800": "v2_s800_bf16"}  # a protocol -> the same runs in bf16
 SCHEDULE_FAMILY = {"v2": ("v2_s200", "v2", "v2_s800", "v2_s1600")}  # protocols that differ from the key's in steps only
 
 

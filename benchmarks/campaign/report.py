@@ -18,7 +18,7 @@ from typing import Dict, List, Optional, Sequence
 
 from benchmarks.campaign import stats
 from benchmarks.campaign.plan import INITS
-from benchmarks.campaign.protocols import PROTOCOLS, SCHEDULE_FAMILY
+from benchmarks.campaign.protocols import PRECISION_SIBLING, PROTOCOLS, SCHEDULE_FAMILY
 from benchmarks.campaign.store import REPO, ResultStore
 
 WEIGHTS = ("final", "ema", "final_pbn", "ema_pbn", "last3")  # the evaluations a record may hold, in table order
@@ -200,6 +200,31 @@ def schedule_table(store: ResultStore, protocol: str) -> List[str]:
             "| steps | mean mAP | std | runs |", "|---:|---:|---:|---|"] + rows + [""]
 
 
+def precision_table(store: ResultStore, protocol: str) -> List[str]:
+    """Each init's runs of `protocol` in bf16 (its PRECISION_SIBLING) against float32, paired by seed on one
+    machine: is bf16 within the protocol's noise (issue 36 item 3)?"""
+    sibling = PRECISION_SIBLING.get(protocol)
+    if sibling is None or not (store.root / sibling).is_dir():
+        return []
+    fp32, bf16 = store.records(protocol), store.records(sibling)
+    readout = readout_of(protocol)
+    rows = []
+    for init in INITS:
+        diff = paired_runs(select(bf16, init, 0.2), select(fp32, init, 0.2), readout)
+        if diff is not None:
+            wall = [r["wall_s"] for r in select(bf16, init, 0.2) if r.get("wall_s")]
+            ref = [r["wall_s"] for r in select(fp32, init, 0.2) if r.get("wall_s")]
+            speed = f"{stats.mean(ref) / stats.mean(wall):.2f}x" if wall and ref else "n/a"
+            rows.append(f"| {LABELS.get(init, init)} | {format_pair(diff)} | {speed} |")
+    if not rows:
+        return []
+    equal = equal_init_pairs(fp32, readout)
+    noise = (f"; for scale, two float32 inits that must be equal differ by a paired std of {equal['std']:.2f}"
+             if equal and equal.get("std") is not None else "")
+    return [f"bf16 (`{sibling}`) − float32, paired by seed on one machine ({WEIGHT_LABELS[readout]}{noise}):", "",
+            "| init (20 %) | bf16 − float32 | wall-time speed-up of the whole run |", "|---|---|---:|"] + rows + [""]
+
+
 def fit_table(records: Sequence[Dict], readout: str) -> List[str]:
     """How far each init's optimisation got (mean training loss over the last 10 % of the steps) beside its mAP,
     and the fit of mAP on that loss over every run: a strong slope says the schedule stops while the runs are still
@@ -249,6 +274,7 @@ def build(store: ResultStore, protocol: str) -> str:
         if table:
             md += table + [""]
     md += schedule_table(store, protocol)
+    md += precision_table(store, protocol)
     md += fit_table(records, readout_of(protocol))
     return "\n".join(md) + "\n"
 
