@@ -288,6 +288,26 @@ def test_precision_table_pairs_bf16_with_float32(tmp_path):
     assert "bf16 (`v2_s800_bf16`)" in report.build(store, "v2_s800")
 
 
+def test_partial_inits_keep_one_module_of_their_parent(tmp_path, monkeypatch):
+    """trail_3d / trail_2d: the parent's backbone file cut to one module, fingerprinted as the parent."""
+    from benchmarks.campaign import inits
+
+    parent = tmp_path / "trail_backbone.pth"
+    state = {"backbone_3d.conv_input.0.weight": torch.ones(2, 3), "backbone_2d.blocks.0.1.weight": torch.zeros(4),
+             "dense_head.conv_cls.weight": torch.ones(1)}
+    inits.write_backbone(state, parent, {"epoch": 3, "it": 30})
+    maker = inits.InitMaker(tmp_path / "work", get_protocol("smoke"), lambda s, f: tmp_path, lambda *a: 0.0)
+    monkeypatch.setattr(maker, "pretrained", lambda init: parent if init == "trail" else None)
+    assert maker.fingerprint("trail_3d") == maker.fingerprint("trail_2d") == maker.fingerprint("trail")
+    for init, kept in (("trail_3d", "backbone_3d.conv_input.0.weight"), ("trail_2d", "backbone_2d.blocks.0.1.weight")):
+        path = maker.make(RunSpec("smoke", init, 0.2, 0, 0))
+        assert path.parent.name == maker.pretrained_dir("trail").name + "_" + init.replace("trail_", "backbone_")
+        loaded = torch.load(path, map_location="cpu", weights_only=False)
+        assert list(loaded["model_state"]) == [kept] and loaded["epoch"] == 3
+        assert maker.make(RunSpec("smoke", init, 0.2, 1, 1)) == path  # made once
+    assert {"trail_3d", "trail_2d"} <= set(report.LABELS)
+
+
 def test_use_amp_is_a_settable_cfg_key():
     from easydict import EasyDict
 

@@ -18,6 +18,10 @@
 * `pointcontrast` / `depthcontrast` / `occupancy_mae`: the peer methods (`pcdet_trail/peers/`), each its shipped
   CPU-size cfg (`PRETRAIN_CFGS`, `cfgs/peer_models/`) pre-trained exactly as `trail` (same frames, steps, batch,
   seed), fingerprinted the same way.
+* `trail_3d` / `trail_2d` (which module carries what the init does): TraIL-Det's `backbone_3d` alone, or its
+  `backbone_2d` alone; the other module keeps the run's own random init, which is scratch's at the same seeds
+  (the model is built under the run's seed before the checkpoint loads). A pair with scratch then differs in one
+  module only. Fingerprinted as their parent init.
 """
 from __future__ import annotations
 
@@ -35,18 +39,22 @@ PRETRAIN_CFG = "cfgs/trail_models/second_tiny_kitti.yaml"  # the pre-training of
 PRETRAIN_BATCH = 1  # scenes per step (each gives two views)
 
 
+# an init that transfers part of another: name -> (parent init, the modules it keeps)
+PARTIAL_INITS = {"trail_3d": ("trail", ("backbone_3d",)), "trail_2d": ("trail", ("backbone_2d",))}
+
+
 def kept_state(model_state: Dict, modules=TRANSFERRED_MODULES) -> Dict:
     return {k: v for k, v in model_state.items() if k.split(".")[0] in modules}
 
 
-def write_backbone(model_state: Dict, out: Path, meta: Dict) -> Path:
-    """An OpenPCDet checkpoint holding only the transferred modules (what `--pretrained_model` loads)."""
+def write_backbone(model_state: Dict, out: Path, meta: Dict, modules=TRANSFERRED_MODULES) -> Path:
+    """An OpenPCDet checkpoint holding only `modules` (what `--pretrained_model` loads)."""
     from pcdet_trail.utils.checkpoint import save_checkpoint
     from pcdet_trail.version import VERSION_TAG
 
-    state = kept_state(model_state)
+    state = kept_state(model_state, modules)
     if not state:
-        raise SystemExit(f"campaign: error: no {' / '.join(TRANSFERRED_MODULES)} weights for {out}")
+        raise SystemExit(f"campaign: error: no {' / '.join(modules)} weights for {out}")
     out.parent.mkdir(parents=True, exist_ok=True)
     save_checkpoint({"epoch": meta.get("epoch"), "it": meta.get("it"), "model_state": state,
                      "version": VERSION_TAG}, out.with_suffix(""))
@@ -131,11 +139,14 @@ class InitMaker:
             return self.random_reseed(spec.nuisance_seed)
         if spec.init in PRETRAINED_INITS:
             return self.pretrained(spec.init)
+        if spec.init in PARTIAL_INITS:
+            return self.partial(spec.init)
         raise SystemExit(f"campaign: error: init '{spec.init}' has no maker (scratch, supervised, random_reseed, "
-                         f"{', '.join(PRETRAINED_INITS)})")
+                         f"{', '.join(PRETRAINED_INITS + tuple(PARTIAL_INITS))})")
 
     def fingerprint(self, init: str) -> Optional[str]:
         """sha256 of the final pre-training cfg of a self-supervised init (data path left out), else None."""
+        init = PARTIAL_INITS.get(init, (init,))[0]
         if init not in PRETRAINED_INITS:
             return None
         from benchmarks.campaign.runner import cfg_sha256
@@ -151,6 +162,19 @@ class InitMaker:
         out_dir = self.pretrained_dir(init)
         data = self.data_for(self.protocol.pretrain_seed, self.protocol.pretrain_frames)
         return self._trained_backbone(out_dir, pretrain_train_args(self.protocol, init, data, out_dir))
+
+    def partial(self, init: str) -> Path:
+        """`init`'s modules of its parent's backbone file, written beside the parent's folder."""
+        from pcdet_trail.utils.checkpoint import load_checkpoint
+
+        parent, modules = PARTIAL_INITS[init]
+        out = self.pretrained_dir(parent).with_name(f"{self.pretrained_dir(parent).name}_{'_'.join(modules)}")
+        backbone = out / "backbone.pth"
+        if backbone.is_file():
+            return backbone
+        ckpt = load_checkpoint(self.pretrained(parent))
+        return write_backbone(ckpt["model_state"], backbone, {"epoch": ckpt.get("epoch"), "it": ckpt.get("it")},
+                              modules)
 
     def supervised_dir(self) -> Path:
         p = self.protocol
