@@ -127,6 +127,8 @@ def test_report_from_result_files(tmp_path):
     body = bench.read_text()
     assert "old table" not in body and "#### Protocol v2" in body and body.endswith("more prose\n")
     assert not report.update_benchmarks_md(readme, store, "v2")  # no report markers in it
+    assert report.report_markers("v2") == (report.REPORT_BEGIN, report.REPORT_END)
+    assert not report.update_benchmarks_md(bench, store, "v2_s200")  # each protocol has its own markers
     png = report.plot(store, "v2", tmp_path / "plot.png")
     assert png.stat().st_size > 1000
 

@@ -381,7 +381,12 @@ def update_readme(readme: Path, store: ResultStore, protocol: str = "v2") -> boo
     return replace_between(readme, README_BEGIN, README_END, readme_rows(store, protocol))
 
 
+def report_markers(protocol: str):
+    """BENCHMARKS.md's markers around `protocol`'s generated report: `<!-- campaign-<protocol>-report -->`."""
+    return f"<!-- campaign-{protocol}-report -->", f"<!-- /campaign-{protocol}-report -->"
+
+
 def update_benchmarks_md(path: Path, store: ResultStore, protocol: str = "v2") -> bool:
-    """Replace the generated tables between BENCHMARKS.md's report markers (headings one level down)."""
+    """Replace the generated tables between BENCHMARKS.md's markers of `protocol` (headings one level down)."""
     text = build(store, protocol).replace("### Protocol", "#### Protocol", 1)
-    return replace_between(path, REPORT_BEGIN, REPORT_END, text.rstrip("\n").splitlines())
+    return replace_between(path, *report_markers(protocol), text.rstrip("\n").splitlines())
