@@ -6,11 +6,17 @@ consumers, the dense heads' 1x1 convs and `.permute(0, 2, 3, 1)`, take it withou
 `False` never, unset (default): only under CPU autocast (bf16, `--use_amp`), where oneDNN's channels_last
 kernels are the fast ones; float32 runs stay bit-identical to the contiguous layout by default (channels_last
 changes float32 sums by ~2e-6 relative).
+
+Each down block starts with OpenPCDet's `ZeroPad2d(1)` + `Conv2d(padding=0)`; the forward runs that pair as one
+conv with `padding=1` (`run_block`): the same sums without materialising and back-propagating through a padded
+copy of the map (SECOND's (2, 256, 102, 90): a fill and a copy each way per step). The modules, and so the
+state_dict keys, stay OpenPCDet's.
 """
 from typing import List, Optional, Tuple
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 from pcdet_trail.utils.errors import ConfigError
 
 
@@ -49,6 +55,31 @@ def _down_block(c_in: int, c_out: int, stride: int, num_layers: int) -> nn.Seque
     for _ in range(num_layers):
         layers += [nn.Conv2d(c_out, c_out, kernel_size=3, padding=1, bias=False), _bn(c_out), nn.ReLU()]
     return nn.Sequential(*layers)
+
+
+def _folded_padding(pad: nn.Module, conv: nn.Module) -> Optional[Tuple[int, int]]:
+    """(pad_h, pad_w) when `pad` then `conv` equal one conv with that padding (a symmetric zero pad in front of an
+    unpadded Conv2d), else None."""
+    if not (isinstance(pad, nn.ZeroPad2d) and type(conv) is nn.Conv2d and conv.padding == (0, 0)
+            and conv.padding_mode == 'zeros'):
+        return None
+    left, right, top, bottom = pad.padding
+    return (top, left) if left == right and top == bottom else None
+
+
+def run_block(block: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """`block(x)`, with each ZeroPad2d + unpadded Conv2d pair run as one padded conv."""
+    layers, i = list(block), 0
+    while i < len(layers):
+        padding = _folded_padding(layers[i], layers[i + 1]) if i + 1 < len(layers) else None
+        if padding is not None:
+            conv = layers[i + 1]
+            x = F.conv2d(x, conv.weight, conv.bias, conv.stride, padding, conv.dilation, conv.groups)
+            i += 2
+        else:
+            x = layers[i](x)
+            i += 1
+    return x
 
 
 def _up_block(c_in: int, c_out: int, stride: float, use_conv_for_no_stride: bool) -> nn.Sequential:
@@ -110,7 +141,7 @@ class BaseBEVBackbone(nn.Module):
             x = x.contiguous(memory_format=torch.channels_last)  # the one layout change; a no-op if already
         ups = []
         for i, block in enumerate(self.blocks):
-            x = block(x)  # (B, NUM_FILTERS[i], H / stride_i, W / stride_i)
+            x = run_block(block, x)  # (B, NUM_FILTERS[i], H / stride_i, W / stride_i)
             ups.append(self.deblocks[i](x) if len(self.deblocks) > 0 else x)
         if len(ups) > 1:
             x = torch.cat(ups, dim=1)

@@ -1,10 +1,18 @@
-"""SECOND's dense head: three 1x1 convs (class, box, direction) over the BEV map (OpenPCDet's `AnchorHeadSingle`)."""
+"""SECOND's dense head: three 1x1 convs (class, box, direction) over the BEV map (OpenPCDet's `AnchorHeadSingle`).
+
+The three convs keep OpenPCDet's modules and state_dict keys, but run as one conv over their concatenated
+weights: the BEV map is read once, and the backward forms one input gradient instead of three summed ones
+(measured: 60 -> 37 ms per step fwd + bwd on SECOND's (2, 256, 100, 88) map at one thread). Each output
+channel is the same dot product, so results equal the separate convs' to float32 rounding.
+"""
 from __future__ import annotations
 
-from typing import Sequence
+from typing import List, Sequence
 
 import numpy as np
+import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from .anchor_head_template import AnchorHeadTemplate
 
@@ -32,19 +40,30 @@ class AnchorHeadSingle(AnchorHeadTemplate):
         nn.init.constant_(self.conv_cls.bias, -np.log((1 - pi) / pi))
         nn.init.normal_(self.conv_box.weight, mean=0, std=0.001)
 
+    def _head_convs(self) -> List[nn.Conv2d]:
+        return [c for c in (self.conv_cls, self.conv_box, self.conv_dir_cls) if c is not None]
+
+    def predict_maps(self, spatial_features_2d: torch.Tensor) -> List[torch.Tensor]:
+        """(cls, box[, dir]) maps, each (B, H, W, A*c): the head's 1x1 convs as one conv, split by channels."""
+        convs = self._head_convs()
+        weight = torch.cat([c.weight for c in convs])  # (sum c_out, C, 1, 1)
+        bias = torch.cat([c.bias for c in convs])
+        fused = F.conv2d(spatial_features_2d, weight.to(spatial_features_2d.dtype), bias.to(spatial_features_2d.dtype))
+        return [m.permute(0, 2, 3, 1).contiguous() for m in fused.split([c.out_channels for c in convs], dim=1)]
+
     def forward(self, data_dict: dict) -> dict:
         """Reads `spatial_features_2d` (B, C, H, W); in training assigns targets from `gt_boxes`; in eval
         (or when boxes are needed for a second stage) writes `batch_cls_preds` (B, A, K) logits,
         `batch_box_preds` (B, A, 7) and `cls_preds_normalized = False`."""
         spatial_features_2d = data_dict['spatial_features_2d']
-        cls_preds = self.conv_cls(spatial_features_2d).permute(0, 2, 3, 1).contiguous()  # (B, H, W, A*K)
-        box_preds = self.conv_box(spatial_features_2d).permute(0, 2, 3, 1).contiguous()  # (B, H, W, A*7)
+        maps = self.predict_maps(spatial_features_2d)
+        cls_preds, box_preds = maps[0], maps[1]  # (B, H, W, A*K), (B, H, W, A*7)
         self.forward_ret_dict['cls_preds'] = cls_preds
         self.forward_ret_dict['box_preds'] = box_preds
 
         dir_cls_preds = None
         if self.conv_dir_cls is not None:
-            dir_cls_preds = self.conv_dir_cls(spatial_features_2d).permute(0, 2, 3, 1).contiguous()  # (B, H, W, A*2)
+            dir_cls_preds = maps[2]  # (B, H, W, A*2)
             self.forward_ret_dict['dir_cls_preds'] = dir_cls_preds
 
         if self.training:
