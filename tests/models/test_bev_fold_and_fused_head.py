@@ -34,6 +34,12 @@ def test_only_symmetric_zero_pads_before_unpadded_convs_fold():
     assert bev._folded_padding(nn.ZeroPad2d((0, 1, 0, 1)), conv) is None  # asymmetric: kept as two ops
     assert bev._folded_padding(nn.ZeroPad2d(1), nn.Conv2d(4, 4, 3, padding=1)) is None
     assert bev._folded_padding(nn.ReflectionPad2d(1), conv) is None
+    hooked = nn.Conv2d(4, 4, 3, bias=False)
+    hooked.register_forward_hook(lambda m, a, o: None)
+    assert bev._folded_padding(nn.ZeroPad2d(1), hooked) is None  # hooks see the modules run as they are
+    patched = nn.Conv2d(4, 4, 3, bias=False)
+    patched.forward = lambda x: x  # e.g. fuse_for_inference's Conv+BN folding replaces the conv's forward
+    assert bev._folded_padding(nn.ZeroPad2d(1), patched) is None
     block = nn.Sequential(nn.ZeroPad2d((0, 1, 0, 1)), conv)
     x = torch.randn(1, 4, 6, 6)
     assert torch.equal(bev.run_block(block, x), block(x))
@@ -73,3 +79,11 @@ def test_fused_head_convs_equal_the_three_convs_and_keep_keys():
     g_sep = torch.autograd.grad(sum((m * w).sum() for m, w in zip(separate, weights)), params)
     assert all(_close(a, b) for a, b in zip(fused, separate))
     assert all(_close(a, b) for a, b in zip(g_fused, g_sep))
+
+
+def test_a_hooked_head_conv_runs_as_itself():
+    head = _head()
+    seen = []
+    head.conv_box.register_forward_hook(lambda m, a, o: seen.append(o.shape))
+    maps = head.predict_maps(torch.randn(1, 16, 4, 4))
+    assert seen == [(1, 14, 4, 4)] and maps[1].shape == (1, 4, 4, 14)

@@ -59,9 +59,12 @@ def _down_block(c_in: int, c_out: int, stride: int, num_layers: int) -> nn.Seque
 
 def _folded_padding(pad: nn.Module, conv: nn.Module) -> Optional[Tuple[int, int]]:
     """(pad_h, pad_w) when `pad` then `conv` equal one conv with that padding (a symmetric zero pad in front of an
-    unpadded Conv2d), else None."""
+    unpadded Conv2d that runs its own forward: not Conv+BN-folded by `fuse_for_inference`, no hooks), else None."""
     if not (isinstance(pad, nn.ZeroPad2d) and type(conv) is nn.Conv2d and conv.padding == (0, 0)
             and conv.padding_mode == 'zeros'):
+        return None
+    if 'forward' in vars(conv) or conv._forward_hooks or conv._forward_pre_hooks or pad._forward_hooks \
+            or pad._forward_pre_hooks:
         return None
     left, right, top, bottom = pad.padding
     return (top, left) if left == right and top == bottom else None

@@ -46,6 +46,8 @@ class AnchorHeadSingle(AnchorHeadTemplate):
     def predict_maps(self, spatial_features_2d: torch.Tensor) -> List[torch.Tensor]:
         """(cls, box[, dir]) maps, each (B, H, W, A*c): the head's 1x1 convs as one conv, split by channels."""
         convs = self._head_convs()
+        if any('forward' in vars(c) or c._forward_hooks or c._forward_pre_hooks for c in convs):
+            return [c(spatial_features_2d).permute(0, 2, 3, 1).contiguous() for c in convs]  # as they are
         weight = torch.cat([c.weight for c in convs])  # (sum c_out, C, 1, 1)
         bias = torch.cat([c.bias for c in convs])
         fused = F.conv2d(spatial_features_2d, weight.to(spatial_features_2d.dtype), bias.to(spatial_features_2d.dtype))
