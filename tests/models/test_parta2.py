@@ -395,7 +395,7 @@ def test_train_and_test_scripts_end_to_end(tmp_path):
     assert "Car AP" in log and "recall_roi_0.3" in log
 
 
-OVERFIT_STEPS = 30  # epochs of one batch (2 frames); ~1 CPU minute
+OVERFIT_STEPS = 50  # epochs of one batch (2 frames); 30 was marginal: on an AVX-512 VM the loss did not halve
 
 
 @pytest.mark.slow
