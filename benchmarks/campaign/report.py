@@ -82,8 +82,11 @@ def machines(records: Sequence[Dict]) -> str:
 def paired_runs(first: Sequence[Dict], second: Sequence[Dict], weights: str) -> Optional[Dict]:
     """first - second over the seeds (k, k) both ran on one machine (`stats.paired`), with `cross_machine`: the
     seeds both ran, but on two machines, left out. None when no seed is shared."""
-    a = {r["subset_seed"]: r for r in first if r["subset_seed"] == r["nuisance_seed"] and value(r, weights) is not None}
-    b = {r["subset_seed"]: r for r in second if r["subset_seed"] == r["nuisance_seed"] and value(r, weights) is not None}
+    def seeded(runs: Sequence[Dict]) -> Dict[int, Dict]:
+        return {r["subset_seed"]: r for r in runs
+                if r["subset_seed"] == r["nuisance_seed"] and value(r, weights) is not None}
+
+    a, b = seeded(first), seeded(second)
     shared = sorted(set(a) & set(b))
     if not shared:
         return None
@@ -177,7 +180,8 @@ def power_lines(records: Sequence[Dict], protocol: str) -> List[str]:
         if p is None or p.get("std") is None:
             continue
         out.append(f"- {WEIGHT_LABELS[weights]}: paired std **{p['std']:.2f}** mAP between scratch and the re-seeded "
-                   f"random init (n={p['n']} seeds, each pair on one machine; {machines(records)}): protocol {protocol} resolves "
+                   f"random init (n={p['n']} seeds, each pair on one machine; {machines(records)}): "
+                   f"protocol {protocol} resolves "
                    f"±{stats.resolvable(p['std'], 5):.2f} mAP with 5 seeds and ±{stats.resolvable(p['std'], 10):.2f} "
                    f"with 10 (2 standard errors); a +1 mAP effect needs {stats.seeds_needed(p['std'], 1.0)} seeds.")
     return out
