@@ -52,14 +52,6 @@ def unpack(ref: str, out: Path) -> Path:
     return out
 
 
-def simulated(root: Path, frames: int) -> Path:
-    if not any(root.glob("*infos_train*.pkl")):
-        subprocess.run([sys.executable, "-m", "pcdet_trail.datasets.synthetic", "--out", str(root), "--format",
-                        "kitti", "--frames", str(frames), "--seed", "0", "--create_infos"], cwd=REPO, check=True,
-                       capture_output=True)
-    return root
-
-
 WORKER = r'''
 import contextlib, json, sys, time
 code, cfg_file, batch, data, precision, steps, threads = sys.argv[1:8]
@@ -126,6 +118,8 @@ def time_cell(code: Path, job: str, data: Path, precision: str, steps: int, thre
 def run(ref: str, jobs: Sequence[str], precisions: Sequence[str], rounds: int, steps: int, threads: int,
         work: Path) -> Dict:
     ref_code = unpack(ref, work / "ref")
+    from benchmarks.profile_step import simulated  # data only: both codes read the same frames
+
     data = simulated(work / "kitti", 16)
     codes = {"ref": ref_code, "ours": REPO}
     times = {(c, j, p): {"cpu": [], "wall": []} for c in codes for j in jobs for p in precisions}

@@ -40,7 +40,9 @@ def test_table_gives_speed_ups_against_the_pinned_commit():
 
 @pytest.mark.slow
 def test_a_worker_times_real_steps_of_this_checkout(tmp_path):
-    data = bench_step_ab.simulated(tmp_path / "kitti", 4)
+    from benchmarks.profile_step import simulated
+
+    data = simulated(tmp_path / "kitti", 4)
     times = bench_step_ab.time_cell(REPO, "second", data, "fp32", steps=1, threads=1)
     assert len(times["cpu"]) == len(times["wall"]) == 1 and times["cpu"][0] > 0
     with pytest.raises(SystemExit, match="worker on"):
