@@ -17,6 +17,7 @@ sys.path.insert(0, str(REPO))
 from benchmarks.campaign import report, runner, stats  # noqa: E402
 from benchmarks.campaign.__main__ import main as campaign_main  # noqa: E402
 from benchmarks.campaign.plan import RunSpec, build_plan  # noqa: E402
+from benchmarks.campaign.runner import Runner  # noqa: E402
 from benchmarks.campaign.protocols import PROTOCOLS, get_protocol  # noqa: E402
 from benchmarks.campaign.store import REQUIRED, ResultStore, read_record  # noqa: E402
 
@@ -95,8 +96,14 @@ def test_report_from_result_files(tmp_path):
               ("random_reseed", 0, 0): 10.5, ("random_reseed", 1, 1): 10.5, ("random_reseed", 2, 2): 13.5}
     for (init, sub, nui), v in values.items():
         spec = RunSpec("v2", init, 0.2, sub, nui)
-        store.write(spec, _record(spec, v - 1.0, v))
+        record = _record(spec, v - 1.0, v)
+        if init == "random_reseed" and sub < 2:  # posthoc --paired_bootstrap on two of the three pairs
+            record["metrics"]["final_pbn"]["bootstrap_vs_scratch"] = {"replicates": 10, "std": 0.3 + 0.2 * sub}
+        store.write(spec, record)
     text = report.build(store, "v2")
+    # the val frames' part of the paired std: root mean square of 0.3 and 0.5, 0.17 / 0.577^2 = 51 %
+    assert "a bootstrap std of 0.41 (the paired difference re-scored on resampled val frames, 2 pairs), 51 %" in text
+    assert "| val frames (bootstrap of the paired difference re-seeded random − scratch" in text
     assert "the protocol's read-out: last-epoch weights, precise BN" in text
     nuisance_row = next(line for line in text.splitlines() if line.startswith("| nuisance seed (subset 0), weight"))
     assert "| 3 | 12.00 | **2.00** |" in nuisance_row
@@ -174,6 +181,18 @@ def test_smoke_campaign_end_to_end_and_resume(tmp_path, capsys):
     assert after["metrics"]["last2"]["mAP_3d_R40"] == pytest.approx(sum(per_epoch) / 2)
     assert {k: v for k, v in after.items() if k != "metrics"} == {k: v for k, v in records[1].items()
                                                                  if k != "metrics"}
+
+    # post hoc: the val-frame bootstrap of each paired difference to scratch (both runs on the same resampled frames)
+    assert campaign_main(["posthoc", "--protocol", "smoke", "--work", str(work), "--results", str(results),
+                          "--paired_bootstrap", "3"]) == 0
+    reseed, scratch = (json.loads(f.read_text()) for f in (files[0], files[1]))
+    assert reseed["metrics"]["final"]["bootstrap_vs_scratch"]["replicates"] == 3
+    assert "bootstrap_vs_scratch" not in scratch["metrics"]["final"]  # scratch has no partner but itself
+    pkl = work / "runs" / "smoke" / "second_scratch_r20_sub0_nui0" / "eval" / "eval_with_train" / "epoch_4" / "val" / \
+        "result.pkl"
+    smoke = get_protocol("smoke")
+    data = Runner(smoke, work, ResultStore(results)).data_for(smoke.sim_seed, smoke.kitti_frames)
+    assert stats.paired_val_bootstrap(pkl, pkl, data, 3)["std"] == 0.0  # a run against itself: no val noise
 
 
 @pytest.mark.slow
@@ -357,3 +376,26 @@ def test_a_protocols_extra_sets_reach_every_fine_tuning():
     assert sets("v2_lrs03")[-2:] == ["OPTIMIZATION.LR_SCALE", "backbone_3d:0.3,backbone_2d:0.3"]
     assert "OPTIMIZATION.LR_SCALE" not in sets("v2") and sets("v2") == sets("v2_lrs03")[:-2]
     assert PROTOCOLS["v2_lrs03"].finetune_iters == PROTOCOLS["v2"].finetune_iters
+
+
+def test_repeat_and_own_init_are_bit_identical_at_one_thread(tmp_path):
+    """A scratch run repeats bit for bit at one thread, and loading its own initial backbone through
+    --pretrained_model (the path every loaded init takes) changes nothing: a gap between a loaded init and scratch
+    is then the weights' doing."""
+    from benchmarks.campaign import repeat
+
+    rows = repeat.repeat("smoke", tmp_path, steps=4, threads=[1])
+    assert rows[0]["steps"] == 4 and rows[0]["bit_identical"], rows
+    loaded = repeat.own_init("smoke", tmp_path, steps=4, seed=1)
+    assert loaded["bit_identical"], loaded
+    assert (tmp_path / "repeat" / "own_init_seed1" / "own_init_loaded" / "run.log").read_text().count(
+        "pretrained") >= 1  # the second run did load the file
+    # and a different backbone does change the run: the check can fail
+    smoke = get_protocol("smoke")
+    run = Runner(smoke, tmp_path, ResultStore(tmp_path / "unused"))
+    data = run.data_for(smoke.sim_seed, smoke.kitti_frames)
+    other_init = repeat.write_backbone(repeat.random_backbone_state(smoke.detector_cfg, data, 7), tmp_path / "b7.pth",
+                                       {"epoch": 0, "it": 0})
+    other = repeat.short_run(run, RunSpec("smoke", "scratch", 0.2, 1, 1), tmp_path / "other", 4, other_init)
+    plain = tmp_path / "repeat" / "own_init_seed1" / "scratch" / "ckpt" / "checkpoint_epoch_4.pth"
+    assert repeat.max_weight_difference(other, plain) > 0

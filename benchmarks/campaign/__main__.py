@@ -49,6 +49,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     p.add_argument("--work", default="output/campaign", help="data, inits and run folders (not committed)")
     p.add_argument("--results", default=str(DEFAULT_RESULTS), help="result files (committed)")
     p.add_argument("--bootstrap", type=int, default=0, help="val-frame bootstrap replicates per evaluation")
+    p.add_argument("--paired_bootstrap", type=int, default=0,
+                   help="posthoc: val-frame bootstrap replicates of each paired difference to scratch")
     p.add_argument("--last_k", type=int, default=0, help="posthoc: the mean of the last K checkpoints' evaluations")
     p.add_argument("--precise_bn", action="store_true",
                    help="posthoc: evaluate the final and EMA weights with recomputed BatchNorm statistics")
@@ -141,8 +143,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         on_change = (lambda spec, rec: commit_result(store.path(spec), spec, rec, lock, "post-hoc evaluations, ")) \
             if args.commit else None
         specs = [spec_of(r) for r in store.records(args.protocol)]
-        print(f"[campaign] posthoc: {posthoc(runner, specs, args.last_k, args.bootstrap, on_change, args.precise_bn)} records "
-              f"updated", flush=True)
+        changed = posthoc(runner, specs, args.last_k, args.bootstrap, on_change, args.precise_bn,
+                          args.paired_bootstrap)
+        print(f"[campaign] posthoc: {changed} records updated", flush=True)
         return 0
     if args.action == "list":
         for spec in plan_of(args):

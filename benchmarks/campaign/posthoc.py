@@ -1,9 +1,11 @@
 """Evaluations added to finished runs whose folders are on this machine: the final and EMA weights with precise
 BatchNorm statistics (`final_pbn`, `ema_pbn`), the mean of the last K checkpoints' evaluations (`last<K>`), the val-
-frame bootstrap of each evaluation, and (always) the training loss at the end (`train_loss_end`). Each rewrites the
-run's result file (the record gains keys; nothing it held changes).
+frame bootstrap of each evaluation, the val-frame bootstrap of each paired difference to scratch (both runs scored
+on the same resampled frames, `bootstrap_vs_scratch`), and (always) the training loss at the end
+(`train_loss_end`). Each rewrites the run's result file (the record gains keys; nothing it held changes).
 
     python -m benchmarks.campaign posthoc --protocol v2 --precise_bn --last_k 3 --bootstrap 50 [--commit]
+    python -m benchmarks.campaign posthoc --protocol v2_s800 --paired_bootstrap 100 [--commit]
 """
 from __future__ import annotations
 
@@ -74,6 +76,29 @@ def add_bootstrap(runner: Runner, spec: RunSpec, record: Dict, replicates: int) 
     return changed
 
 
+def add_paired_bootstrap(runner: Runner, spec: RunSpec, record: Dict, replicates: int) -> bool:
+    """metrics[w]['bootstrap_vs_scratch'] of a non-scratch run: the val-frame bootstrap of (this run - scratch at
+    the same seeds), when scratch's record is of the same machine and both evaluations' predictions are here."""
+    from benchmarks.campaign.report import machine
+
+    if spec.init == "scratch":
+        return False
+    partner = RunSpec(spec.protocol, "scratch", spec.ratio, spec.subset_seed, spec.nuisance_seed)
+    partner_record = runner.store.load(partner)
+    if partner_record is None or machine(partner_record) != machine(record):
+        return False
+    changed = False
+    data = runner.data_for(runner.protocol.sim_seed, runner.protocol.kitti_frames)
+    for weights in ("final", "ema", "final_pbn", "ema_pbn"):
+        metrics: Optional[Dict] = record["metrics"].get(weights)
+        pkl, partner_pkl = (runner.eval_dir(s, weights) / "result.pkl" for s in (spec, partner))
+        if metrics is None or "bootstrap_vs_scratch" in metrics or not (pkl.is_file() and partner_pkl.is_file()):
+            continue
+        metrics["bootstrap_vs_scratch"] = stats.paired_val_bootstrap(pkl, partner_pkl, data, replicates)
+        changed = True
+    return changed
+
+
 def add_train_loss_end(runner: Runner, spec: RunSpec, record: Dict) -> bool:
     """record['train_loss_end'] (`Runner.train_loss_end`) for a record written before the key existed."""
     if "train_loss_end" in record:
@@ -86,7 +111,7 @@ def add_train_loss_end(runner: Runner, spec: RunSpec, record: Dict) -> bool:
 
 
 def posthoc(runner: Runner, specs: List[RunSpec], last_k: int, bootstrap: int, on_change=None,
-            precise_bn: bool = False) -> int:
+            precise_bn: bool = False, paired_bootstrap: int = 0) -> int:
     """Add what is asked to every finished run of `specs` found here; returns how many records changed."""
     changed = 0
     for spec in specs:
@@ -97,6 +122,7 @@ def posthoc(runner: Runner, specs: List[RunSpec], last_k: int, bootstrap: int, o
         did = (add_precise_bn(runner, spec, record) if precise_bn else False) or did
         did = (add_last_k(runner, spec, record, last_k) if last_k > 1 else False) or did
         did = (add_bootstrap(runner, spec, record, bootstrap) if bootstrap else False) or did
+        did = (add_paired_bootstrap(runner, spec, record, paired_bootstrap) if paired_bootstrap else False) or did
         if did:
             runner.store.write(spec, record)
             changed += 1
@@ -104,5 +130,7 @@ def posthoc(runner: Runner, specs: List[RunSpec], last_k: int, bootstrap: int, o
                 on_change(spec, record)
             print(f"[campaign] {spec.run_id}: " + ", ".join(
                 f"{w} {m['mAP_3d_R40']:.2f}" + (f" (bootstrap std {m['bootstrap']['std']:.2f})" if "bootstrap" in m
-                                                else "") for w, m in record["metrics"].items()), flush=True)
+                                                else "")
+                + (f" (vs scratch: bootstrap std {m['bootstrap_vs_scratch']['std']:.2f})"
+                   if "bootstrap_vs_scratch" in m else "") for w, m in record["metrics"].items()), flush=True)
     return changed

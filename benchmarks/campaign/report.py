@@ -5,16 +5,17 @@
   last-epoch weights and for their average (EMA), per class and for the mAP.
 * Controls and inits: mean ± std per init, the difference to scratch paired by seed with its 95 % interval, and
   the share of the positive control's gain an init recovers (scratch 0 %, supervised 100 %).
-* Power: the paired std of two inits that must be equal (scratch against the re-seeded random init), and what
-  it lets N seeds resolve.
+* Power: the paired std of two inits that must be equal (scratch against the re-seeded random init), what it
+  lets N seeds resolve, and how much of it is the choice of val frames (the paired val-frame bootstrap).
 Runs of different CPUs are never pooled silently: each table names the machines behind it (CPU model and
 vector ISA, since one model name covers VMs with and without AVX-512), and a paired difference only pairs two runs
 of one machine: the same seed on another ISA rounds differently, and the pair would carry that noise too.
 """
 from __future__ import annotations
 
+import math
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 from benchmarks.campaign import stats
 from benchmarks.campaign.plan import INITS
@@ -139,6 +140,11 @@ def noise_table(records: Sequence[Dict]) -> List[str]:
         if boots[weights]:
             md.append(f"| val frames (bootstrap of one run's predictions, mean over runs), {WEIGHT_LABELS[weights]} | "
                       f"{len(boots[weights])} | | **{_fmt(stats.mean(boots[weights]))}** | | | |")
+    for weights in present(records):
+        boot, n = paired_val_bootstrap_std(records, "random_reseed", weights)
+        if boot is not None:
+            md.append(f"| val frames (bootstrap of the paired difference re-seeded random − scratch, both runs on the "
+                      f"same resampled frames), {WEIGHT_LABELS[weights]} | {n} | | **{_fmt(boot)}** | | | |")
     return md
 
 
@@ -173,17 +179,32 @@ def init_table(records: Sequence[Dict], ratio: float, readout: str) -> List[str]
     return md
 
 
+def paired_val_bootstrap_std(records: Sequence[Dict], init: str, weights: str) -> Tuple[Optional[float], int]:
+    """(root of the mean variance, pairs) of the val-frame bootstrap of `init` - scratch at 20 % (posthoc
+    --paired_bootstrap): the part of a paired difference that is the choice of val frames."""
+    boots = [r["metrics"][weights]["bootstrap_vs_scratch"]["std"] for r in select(records, init, 0.2, same_seeds=True)
+             if "bootstrap_vs_scratch" in r["metrics"].get(weights, {})]
+    return (math.sqrt(sum(b * b for b in boots) / len(boots)) if boots else None), len(boots)
+
+
 def power_lines(records: Sequence[Dict], protocol: str) -> List[str]:
     out = []
     for weights in present(records):
         p = equal_init_pairs(records, weights)
         if p is None or p.get("std") is None:
             continue
-        out.append(f"- {WEIGHT_LABELS[weights]}: paired std **{p['std']:.2f}** mAP between scratch and the re-seeded "
-                   f"random init (n={p['n']} seeds, each pair on one machine; {machines(records)}): "
-                   f"protocol {protocol} resolves "
-                   f"±{stats.resolvable(p['std'], 5):.2f} mAP with 5 seeds and ±{stats.resolvable(p['std'], 10):.2f} "
-                   f"with 10 (2 standard errors); a +1 mAP effect needs {stats.seeds_needed(p['std'], 1.0)} seeds.")
+        line = (f"- {WEIGHT_LABELS[weights]}: paired std **{p['std']:.2f}** mAP between scratch and the re-seeded "
+                f"random init (n={p['n']} seeds, each pair on one machine; {machines(records)}): "
+                f"protocol {protocol} resolves "
+                f"±{stats.resolvable(p['std'], 5):.2f} mAP with 5 seeds and ±{stats.resolvable(p['std'], 10):.2f} "
+                f"with 10 (2 standard errors); a +1 mAP effect needs {stats.seeds_needed(p['std'], 1.0)} seeds.")
+        boot, n = paired_val_bootstrap_std(records, "random_reseed", weights)
+        if boot is not None:
+            share = min(1.0, (boot / p["std"]) ** 2)
+            line += (f" Of it, the choice of val frames: a bootstrap std of {boot:.2f} (the paired difference "
+                     f"re-scored on resampled val frames, {n} pair{'s' if n > 1 else ''}), {100 * share:.0f} % of the "
+                     f"paired variance; the rest ({math.sqrt(max(0.0, p['std'] ** 2 - boot ** 2)):.2f} std) is training's.")
+        out.append(line)
     return out
 
 

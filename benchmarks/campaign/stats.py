@@ -67,20 +67,31 @@ def format_paired(p: Optional[Dict]) -> str:
 def bootstrap_maps(gt_annos: List[dict], dt_annos: List[dict], replicates: int, seed: int = 0,
                    classes: Sequence[str] = CLASSES) -> List[float]:
     """Moderate 3D R40 mAP of `replicates` resamplings (with replacement) of the val frames."""
+    return [row[0] for row in bootstrap_map_rows(gt_annos, [dt_annos], replicates, seed, classes)]
+
+
+def bootstrap_map_rows(gt_annos: List[dict], dt_runs: Sequence[List[dict]], replicates: int, seed: int = 0,
+                       classes: Sequence[str] = CLASSES) -> List[List[float]]:
+    """Per replicate, the moderate 3D R40 mAP of each run in `dt_runs` on one and the same resampling of the frames
+    (so a paired difference sees the frames both runs were scored on)."""
     from pcdet_trail.datasets.kitti.kitti_object_eval_python.eval import get_official_eval_result
     from pcdet_trail.engine.eval_utils import moderate_map
 
     rng = np.random.default_rng(seed)
-    maps = []
+    rows = []
     for _ in range(replicates):
         idx = rng.integers(0, len(gt_annos), len(gt_annos))
-        text, _ = get_official_eval_result([gt_annos[i] for i in idx], [dt_annos[i] for i in idx], list(classes))
-        maps.append(moderate_map(text, "3d", "R40", list(classes)))
-    return maps
+        gts = [gt_annos[i] for i in idx]
+        row = []
+        for dt in dt_runs:
+            text, _ = get_official_eval_result(gts, [dt[i] for i in idx], list(classes))
+            row.append(moderate_map(text, "3d", "R40", list(classes)))
+        rows.append(row)
+    return rows
 
 
-def val_bootstrap(result_pkl: Path, data_root: Path, replicates: int) -> Dict:
-    """{'replicates', 'std', 'p2.5', 'p97.5'} of the val-frame bootstrap of one evaluation's predictions."""
+def _val_annos(result_pkl: Path, data_root: Path):
+    """(gt annos of the val infos, the predictions of `result_pkl` in the same frame order)."""
     with open(result_pkl, "rb") as f:
         det_annos = pickle.load(f)
     with open(Path(data_root) / "kitti_infos_val.pkl", "rb") as f:
@@ -91,6 +102,22 @@ def val_bootstrap(result_pkl: Path, data_root: Path, replicates: int) -> Dict:
     if missing:
         raise SystemExit(f"campaign: error: {result_pkl} has no predictions for {len(missing)} val frames "
                          f"(first: {missing[0]}); is it an evaluation of {data_root}?")
-    maps = bootstrap_maps([info["annos"] for info in infos], [by_frame[f] for f in frames], replicates)
+    return [info["annos"] for info in infos], [by_frame[f] for f in frames]
+
+
+def val_bootstrap(result_pkl: Path, data_root: Path, replicates: int) -> Dict:
+    """{'replicates', 'std', 'p2.5', 'p97.5'} of the val-frame bootstrap of one evaluation's predictions."""
+    gt, dt = _val_annos(result_pkl, data_root)
+    maps = bootstrap_maps(gt, dt, replicates)
     return {"replicates": replicates, "std": std(maps), "p2.5": float(np.percentile(maps, 2.5)),
             "p97.5": float(np.percentile(maps, 97.5))}
+
+
+def paired_val_bootstrap(result_pkl: Path, partner_pkl: Path, data_root: Path, replicates: int) -> Dict:
+    """{'replicates', 'std', 'corr'}: the val-frame bootstrap of the difference (this run - its partner), both runs
+    scored on the same resampled frames: how much of a paired difference the choice of val frames makes."""
+    gt, dt = _val_annos(result_pkl, data_root)
+    _, partner = _val_annos(partner_pkl, data_root)
+    rows = np.asarray(bootstrap_map_rows(gt, [dt, partner], replicates))
+    return {"replicates": replicates, "std": std(rows[:, 0] - rows[:, 1]),
+            "corr": float(np.corrcoef(rows[:, 0], rows[:, 1])[0, 1]) if replicates > 2 else None}
