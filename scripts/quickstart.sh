@@ -6,7 +6,7 @@
 #      the label-efficiency benchmark's fine-tuning set,
 #   3. take the TraIL-Det backbone of the model zoo (model_zoo/second_tiny_trail_sim_kitti.pth.xz: pre-trained
 #      without labels on 100 frames of another simulator seed by the command in its card, checked by sha256),
-#      or pre-train it here with QUICKSTART_PRETRAIN=1 (the same recipe, about 8 minutes more),
+#      or pre-train it here with QUICKSTART_PRETRAIN=1 (the card's command, about 9 minutes more),
 #   4. fine-tune SECOND (cfgs/kitti_models/second_tiny.yaml) on 20 % of the labels twice, from scratch and from
 #      the pre-trained backbone (--pretrained_model), same seed, 400 steps, both at once on a core each, and
 #      evaluate both (KITTI evaluator): with the defaults these are benchmarks/label_efficiency.py's runs of seed 0,
@@ -27,7 +27,8 @@
 #   QUICKSTART_FINETUNE_EPOCHS=     epochs instead (over the labelled frames)
 #   QUICKSTART_PRETRAIN=0           1: pre-train the backbone here instead of the model zoo entry
 #   QUICKSTART_PRETRAIN_FRAMES=200  with QUICKSTART_PRETRAIN=1: unlabelled frames simulated (train half used)
-#   QUICKSTART_PRETRAIN_EPOCHS=3    with QUICKSTART_PRETRAIN=1: TraIL-Det pre-training epochs
+#   QUICKSTART_PRETRAIN_EPOCHS=4    with QUICKSTART_PRETRAIN=1: TraIL-Det pre-training epochs (4 x 100 = 400 steps)
+#   QUICKSTART_PRETRAIN_BATCH=1     with QUICKSTART_PRETRAIN=1: scenes per pre-training step (two views each)
 #   QUICKSTART_PRETRAINED_CKPT=     another pre-trained checkpoint to fine-tune from
 #   QUICKSTART_JOBS=2               fine-tunings at once (1: one after the other, all cores each)
 #   QUICKSTART_BATCH=2              batch size
@@ -59,6 +60,7 @@ exec "$PY" -m pcdet_trail.engine.quickstart \
   --data "${QUICKSTART_DATA:-data/quickstart_kitti}" --out "${OUT}" \
   --frames "${QUICKSTART_FRAMES:-80}" --seed "${QUICKSTART_SEED:-0}" \
   --label_ratio "${QUICKSTART_LABEL_RATIO:-0.2}" --finetune_iters "${QUICKSTART_FINETUNE_ITERS:-400}" \
-  --pretrain_frames "${QUICKSTART_PRETRAIN_FRAMES:-200}" --pretrain_epochs "${QUICKSTART_PRETRAIN_EPOCHS:-3}" \
+  --pretrain_frames "${QUICKSTART_PRETRAIN_FRAMES:-200}" --pretrain_epochs "${QUICKSTART_PRETRAIN_EPOCHS:-4}" \
+  --pretrain_batch "${QUICKSTART_PRETRAIN_BATCH:-1}" \
   --jobs "${QUICKSTART_JOBS:-2}" --batch "${QUICKSTART_BATCH:-2}" --workers "${QUICKSTART_WORKERS:-0}" \
   --vis_frames "${QUICKSTART_VIS_FRAMES:-4}" --start_time "${START}" ${EXTRA[@]+"${EXTRA[@]}"}

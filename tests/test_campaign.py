@@ -2,7 +2,9 @@
 report rebuilt from result files, and one real end-to-end campaign at smoke size (train.py, EMA, resume)."""
 from __future__ import annotations
 
+import io
 import json
+import lzma
 import math
 import sys
 from pathlib import Path
@@ -217,6 +219,23 @@ def test_smoke_self_supervised_init_is_made_once_and_fingerprinted(tmp_path, mon
     # ProposalContrast's variant of the same cfg is another pre-training
     maker = inits.InitMaker(work, get_protocol("smoke"), lambda s, f: work, lambda *a: 0.0)
     assert maker.fingerprint("proposalcontrast") != fingerprint and maker.fingerprint("scratch") is None
+
+    # its model zoo entry: the same tensors, a card with the recipe and the paired figures of the result files
+    from benchmarks.campaign import zoo
+
+    spec = RunSpec("smoke", "scratch", 0.2, 0, 0)
+    scratch = {**record, "run_id": spec.run_id, "init": "scratch", "init_fingerprint": None}
+    scratch["metrics"] = {w: {**m, "mAP_3d_R40": m["mAP_3d_R40"] - 2.0} for w, m in record["metrics"].items()}
+    ResultStore(results).write(spec, scratch)
+    card = zoo.make_entry("smoke", "trail", work, results, tmp_path / "zoo" / "entry.pth.xz", None)
+    exported = torch.load(io.BytesIO(lzma.open(tmp_path / "zoo" / "entry.pth.xz").read()), map_location="cpu",
+                          weights_only=False)["model_state"]
+    assert set(exported) == set(state) and all(torch.equal(exported[k], state[k]) for k in state)
+    assert card["pretraining"]["fingerprint"] == fingerprint and card["pretraining"]["steps"] == 4
+    assert card["benchmark"]["per_seed"]["0"]["trail"] - card["benchmark"]["per_seed"]["0"]["scratch"] == \
+        pytest.approx(2.0, abs=0.011)
+    assert card["benchmark"]["gain"] == "+2.00 (n=1)" and not card["benchmark"]["established"]
+    assert any("no gain is established" in line for line in card["summary"])
 
     real_sets = inits.pretrain_sets
     monkeypatch.setattr(inits, "pretrain_sets", lambda init: real_sets(init) + ["MODEL.TRAIL.DESCRIPTOR.K", "5"])

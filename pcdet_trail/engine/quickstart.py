@@ -279,7 +279,7 @@ class Quickstart:
             args.finetune_iters / _train_iters(self.n_labelled, args.batch, 1)))
         self.runs = {"scratch": self.out / "finetune_scratch", "trail": self.out / "finetune_trail"}
         self.pre_dir = self.out / "pretrain"
-        self.unlabeled = Path(f"{self.data}_unlabeled")  # --pretrain: the pre-training set (labels unused)
+        self.unlabeled = Path(f"{self.data}_unlabeled")  # --pretrain: the pre-training set (no labels)
         self.parallel = args.jobs >= 2 and (os.cpu_count() or 1) >= 2
 
     def pretrained_ckpt(self) -> Path:
@@ -316,11 +316,13 @@ class Quickstart:
         a = self.args
         if a.pretrain:
             n_pre = max(1, a.pretrain_frames // 2)  # the train half of the unlabelled set
+            steps = _train_iters(n_pre, a.pretrain_batch, a.pretrain_epochs)
             cost = (2 * SEC_PER_START + SEC_PER_FRAME_SIM * a.pretrain_frames
-                    + SEC_PER_ITER["pretrain"] * _train_iters(n_pre, a.batch, a.pretrain_epochs))
+                    + SEC_PER_ITER["pretrain"] * steps * a.pretrain_batch / 2)
             return Stage("pretrain", f"pre-training SECOND's backbone with TraIL-Det on {n_pre} unlabelled frames "
-                                     f"(simulator seed {a.pretrain_seed}, labels unused; {a.pretrain_epochs} "
-                                     f"epochs)", cost, self.pretrain, lambda: self.pretrained_ckpt().is_file())
+                                     f"(simulator seed {a.pretrain_seed}; {steps} steps of {a.pretrain_batch} "
+                                     f"scene)", cost, self.pretrain,
+                         lambda: self.pretrained_ckpt().is_file())
         return Stage("backbone", f"the pre-trained backbone: {a.pretrained_ckpt} (no pre-training here; "
                                  f"QUICKSTART_PRETRAIN=1 runs it)", 1.0, self.check_backbone)
 
@@ -359,8 +361,17 @@ class Quickstart:
         stamp = f"frames={a.pretrain_frames} seed={a.pretrain_seed}"
         if not _stamped(self.unlabeled, stamp):
             self._simulate(self.unlabeled, a.pretrain_frames, a.pretrain_seed, labelled=False)
-        _run(self._train_cmd(cfg_file, self.pre_dir, a.pretrain_epochs, ["DATA_CONFIG.UNLABELED", "True"],
-                             self.unlabeled, PRETRAIN_SEED), "TraIL-Det pre-training", self.pre_dir)
+        _run(self.pretrain_cmd(), "TraIL-Det pre-training", self.pre_dir)
+
+    def pretrain_cmd(self) -> List[str]:
+        """The model zoo entry's pre-training (benchmarks/campaign/inits.py `pretrain_train_args` of `trail`, with
+        `train.py --seed 0` for the driver's `--seeded_train 0`) on frames without labels (`DATA_CONFIG.UNLABELED`:
+        the same weights bit for bit as the campaign's run over labelled infos, tests/engine/test_quickstart.py)."""
+        a = self.args
+        cmd = self._train_cmd(a.pretrain_cfg, self.pre_dir, a.pretrain_epochs, ["DATA_CONFIG.UNLABELED", "True"],
+                              self.unlabeled, PRETRAIN_SEED)
+        cmd[cmd.index("--batch_size") + 1] = a.pretrain_batch
+        return cmd
 
     def check_backbone(self) -> None:
         """The model zoo checkpoint is the file its card describes (sha256); its card's facts are printed."""
@@ -440,8 +451,8 @@ class Quickstart:
         return f"TraIL-Det backbone: {Path(a.pretrained_ckpt).name}"
 
     def benchmark_lines(self) -> List[str]:
-        """Where this run sits among the benchmark's seeds, when it is one of them: the zoo checkpoint fine-tuned
-        with the card's fine-tuning settings (the same runs as benchmarks/label_efficiency.py's, seed for seed)."""
+        """What the benchmark measured with the zoo checkpoint (its card's `benchmark` block): the gain, with its
+        interval, or that none is established; and this seed's figures when this run has the card's settings."""
         from pcdet_trail.tools.export_pretrained import card_path
 
         a = self.args
@@ -449,13 +460,28 @@ class Quickstart:
         if a.pretrain or not card_file.is_file():
             return []
         bench = json.loads(card_file.read_text()).get("benchmark")
+        if not bench or not bench.get("per_seed"):
+            return []
         mine = {"frames": a.frames, "label_ratio": a.label_ratio, "batch": a.batch,
                 "steps": _train_iters(self.n_labelled, a.batch, self.finetune_epochs)}
-        if not bench or any(bench["finetune"].get(k) != v for k, v in mine.items()):
-            return []
+        same = all(bench["finetune"].get(k) == v for k, v in mine.items())
+        verdict = ""
+        if "established" in bench:
+            if bench.get("ci95") is None:
+                verdict = "; no gain is established (one seed gives no interval)"
+            elif bench["established"] and bench["ci95"][0] > 0:
+                verdict = "; a gain is established (its 95 % interval excludes 0)"
+            else:
+                verdict = "; a loss is established (its 95 % interval lies below 0)" \
+                    if bench["established"] else "; no gain is established (its 95 % interval includes 0)"
+        lines = [f"The benchmark ({bench['where']}) fine-tuned this backbone on seeds {', '.join(bench['per_seed'])}: "
+                 f"TraIL-Det - scratch {bench['gain']}{verdict}."]
+        if not same:
+            f = bench["finetune"]
+            lines.append(f"(Its fine-tunings: {f['frames']} frames, {f['label_ratio']:.0%} labelled, {f['steps']} "
+                         f"steps; this run: {a.frames} frames, {mine['steps']} steps: another, smaller setting.)")
+            return lines
         runs = bench["per_seed"].get(str(a.seed))
-        lines = [f"The benchmark ({bench['where']}) ran these settings on seeds {', '.join(bench['per_seed'])}: "
-                 f"TraIL-Det - scratch {bench['gain']}."]
         if runs is not None:
             lines.append(f"Its seed {a.seed}: scratch {runs['scratch']:.2f}, TraIL-Det {runs['trail']:.2f} moderate "
                          f"mAP (this run's figures equal them on a CPU of that kind at one thread per run; other "
@@ -532,10 +558,11 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
                         "its card)")
     p.add_argument("--pretrain", action="store_true",
                    help="pre-train the backbone here instead (the zoo entry's recipe: --pretrain_frames frames "
-                        "of simulator seed --pretrain_seed, --pretrain_cfg, --pretrain_epochs)")
+                        "of simulator seed --pretrain_seed, --pretrain_cfg, --pretrain_epochs of --pretrain_batch)")
     p.add_argument("--pretrain_frames", type=int, default=200, help="unlabelled frames simulated (train half used)")
     p.add_argument("--pretrain_seed", type=int, default=UNLABELED_SEED, help="their simulator seed")
-    p.add_argument("--pretrain_epochs", type=int, default=3)
+    p.add_argument("--pretrain_epochs", type=int, default=4, help="4 x 100 frames = the zoo entry's 400 steps")
+    p.add_argument("--pretrain_batch", type=int, default=1, help="scenes per pre-training step (two views each)")
     p.add_argument("--pretrain_cfg", default=PRETRAIN_CFG, help="TrailPretrain cfg of SECOND's backbone")
     p.add_argument("--jobs", type=int, default=2, help="2: both fine-tunings at once, one core each (1: in turn)")
     p.add_argument("--batch", type=int, default=2)
@@ -545,7 +572,7 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     p.add_argument("--score_thresh", type=float, default=0.3)
     p.add_argument("--start_time", type=float, default=None, help="epoch seconds the run began (ETA includes it)")
     args = p.parse_args(argv)
-    for key in ("frames", "pretrain_frames", "pretrain_epochs", "finetune_iters", "batch", "jobs"):
+    for key in ("frames", "pretrain_frames", "pretrain_epochs", "pretrain_batch", "finetune_iters", "batch", "jobs"):
         if getattr(args, key) < 1:
             p.error(f"--{key} must be >= 1, got {getattr(args, key)}")
     if args.finetune_epochs is not None and args.finetune_epochs < 1:

@@ -214,18 +214,90 @@ def test_the_stages_console_level_defaults_to_warning_and_the_user_wins(monkeypa
 
 
 def test_the_benchmarks_figures_are_printed_only_for_the_cards_settings(tmp_path):
-    """With the defaults the two fine-tunings are the label-efficiency benchmark's runs of the seed: the card's
-    per-seed figures are shown; other settings (or a backbone pre-trained here) get no comparison."""
+    """The zoo card's benchmark block: the gain with its interval and whether it is established, always; a seed's
+    own figures only when this run has the card's fine-tuning settings; nothing for a backbone pre-trained here."""
     from pcdet_trail.engine.quickstart import Quickstart, parse_args
 
-    card = json.loads((REPO / "model_zoo" / "second_tiny_trail_sim_kitti.json").read_text())
-    seed0 = card["benchmark"]["per_seed"]["0"]
+    real = json.loads((REPO / "model_zoo" / "second_tiny_trail_sim_kitti.json").read_text())["benchmark"]
     lines = Quickstart(parse_args(["--out", str(tmp_path)])).benchmark_lines()
-    assert card["benchmark"]["gain"] in lines[0]
-    assert f"Its seed 0: scratch {seed0['scratch']:.2f}, TraIL-Det {seed0['trail']:.2f}" in lines[1]
-    assert len(Quickstart(parse_args(["--out", str(tmp_path), "--seed", "99"])).benchmark_lines()) == 1
-    assert Quickstart(parse_args(["--out", str(tmp_path), "--finetune_iters", "200"])).benchmark_lines() == []
+    assert real["gain"] in lines[0]
+    assert ("no gain is established" in lines[0]) == (not real["established"] or real["ci95"][0] <= 0)
+    card = {"benchmark": {"where": "BENCHMARKS.md, protocol x", "protocol": "x", "established": False,
+                          "ci95": [-3.0, 1.0], "gain": "-1.00 ± 0.50 SE, 95 % [-3.00, +1.00] (n=3, above in 1)",
+                          "finetune": {"frames": 80, "label_ratio": 0.2, "batch": 2, "steps": 400},
+                          "per_seed": {"0": {"scratch": 14.82, "trail": 15.33}, "1": {"scratch": 20.0, "trail": 19.0}}}}
+    (tmp_path / "zoo.json").write_text(json.dumps(card))
+    ckpt = str(tmp_path / "zoo.pth.xz")
+    lines = Quickstart(parse_args(["--out", str(tmp_path), "--pretrained_ckpt", ckpt])).benchmark_lines()
+    assert "seeds 0, 1: TraIL-Det - scratch -1.00 ± 0.50 SE" in lines[0] and "no gain is established" in lines[0]
+    assert "Its seed 0: scratch 14.82, TraIL-Det 15.33" in lines[1]
+    assert len(Quickstart(parse_args(["--out", str(tmp_path), "--pretrained_ckpt", ckpt, "--seed", "99"]))
+               .benchmark_lines()) == 1
+    other = Quickstart(parse_args(["--out", str(tmp_path), "--pretrained_ckpt", ckpt, "--finetune_iters", "200"]))
+    assert "another, smaller setting" in other.benchmark_lines()[1]
+    card["benchmark"].update(established=True, ci95=[0.5, 3.0])
+    (tmp_path / "zoo.json").write_text(json.dumps(card))
+    assert "a gain is established" in Quickstart(parse_args(["--out", str(tmp_path), "--pretrained_ckpt", ckpt])
+                                                 ).benchmark_lines()[0]
     assert Quickstart(parse_args(["--out", str(tmp_path), "--pretrain"])).benchmark_lines() == []
+
+
+def test_the_pretraining_here_is_the_zoo_entrys_command(tmp_path):
+    """QUICKSTART_PRETRAIN=1 runs the campaign's `trail` init command (benchmarks/campaign/inits.py), so that at one
+    thread it remakes the model zoo file: same cfg, sets, batch, epochs and seed; the folders differ, and the
+    quickstart's frames have no labels (DATA_CONFIG.UNLABELED)."""
+    sys.path.insert(0, str(REPO))
+    from benchmarks.campaign.inits import pretrain_train_args
+    from benchmarks.campaign.protocols import get_protocol
+    from pcdet_trail.engine.quickstart import Quickstart, parse_args
+
+    qs = Quickstart(parse_args(["--out", str(tmp_path), "--pretrain"]))
+    ours = [str(x) for x in qs.pretrain_cmd()]
+    theirs = pretrain_train_args(get_protocol("v2_s800"), "trail", Path("DATA"), Path("OUT"))
+
+    def options(args):
+        opts, key = {}, None
+        for x in args[args.index("--cfg_file"):]:
+            if x == "--set":
+                break
+            if x.startswith("--"):
+                key = x
+                opts[key] = None
+            else:
+                opts[key] = x
+        return {k: v for k, v in opts.items() if k not in ("--output_dir", "--logger_iter_interval")}
+
+    assert {k: v for k, v in options(ours).items() if k != "--seed"} == options(theirs)
+    assert ours[ours.index("--seed") + 1] == "0"  # the init maker's --seeded_train 0
+    assert ours[ours.index("--set") + 1:] == ["DATA_CONFIG.DATA_PATH", str(qs.unlabeled), "DATA_CONFIG.UNLABELED",
+                                              "True"]  # the same weights: the next test
+    assert theirs[theirs.index("--set") + 1:] == ["DATA_CONFIG.DATA_PATH", "DATA"]  # no sets for `trail`
+    card = json.loads((REPO / "model_zoo" / "second_tiny_trail_sim_kitti.json").read_text())
+    assert card["pretraining"]["steps"] == 400 and card["pretraining"]["batch"] == 1 and card["it"] == 400
+
+
+@pytest.mark.slow
+def test_unlabelled_pretraining_is_the_campaigns_labelled_one_bit_for_bit(tmp_path):
+    """The pre-training reads points only: on the same simulated frames without labels (`DATA_CONFIG.UNLABELED`,
+    frames listed from ImageSets) it ends with the same weights as the campaign's run over labelled infos."""
+    sys.path.insert(0, str(REPO))
+    from benchmarks.campaign.repeat import max_weight_difference
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    ckpts = []
+    for name, infos, sets in (("labelled", ["--create_infos"], []), ("unlabelled", [], ["DATA_CONFIG.UNLABELED",
+                                                                                      "True"])):
+        data, out = tmp_path / f"data_{name}", tmp_path / f"run_{name}"
+        subprocess.run([sys.executable, "-m", "pcdet_trail.datasets.synthetic", "--out", data, "--format", "kitti",
+                        "--frames", "6", "--seed", "7", "--workers", "1", *infos], check=True, env=env, cwd=REPO,
+                       capture_output=True)
+        subprocess.run([sys.executable, "scripts/train.py", "--cfg_file", "cfgs/trail_models/second_tiny_kitti.yaml",
+                        "--output_dir", out, "--epochs", "1", "--batch_size", "1", "--workers", "0", "--seed", "0",
+                        "--set", "DATA_CONFIG.DATA_PATH", data, *sets], check=True, env=env, cwd=REPO,
+                       capture_output=True)
+        ckpts.append(out / "ckpt" / "checkpoint_epoch_1.pth")
+    assert not list((tmp_path / "data_unlabelled").glob("kitti_infos_*.pkl"))
+    assert max_weight_difference(*ckpts) == 0.0
 
 
 def test_the_protocol_v2_figures_come_from_the_result_files(tmp_path):

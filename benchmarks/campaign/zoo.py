@@ -1,0 +1,159 @@
+"""A model zoo entry of a campaign init: the pre-training checkpoint that a protocol's rows fine-tuned from, cut to
+the detector's modules (`python -m pcdet_trail.tools.export_pretrained`), with a card that holds the command that
+made it, its data and seeds, its linear probe and the protocol's figures for it, seed by seed.
+
+    python -m benchmarks.campaign.zoo --init trail --protocol v2_s800 --probe output/probe_zoo/probe.json \\
+        --out model_zoo/second_tiny_trail_sim_kitti.pth.xz
+
+The card's `benchmark` block is rebuilt from the committed result files (`benchmarks/results/<protocol>/`): the
+init's runs against scratch at the same seeds, paired on one machine only, with the 95 % interval. The quickstart
+prints the card's `summary` lines and the gain, or that none is established.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+from benchmarks.campaign import report, stats
+from benchmarks.campaign.inits import PRETRAIN_BATCH, PRETRAINED_INITS, InitMaker, pretrain_sets
+from benchmarks.campaign.protocols import PROTOCOLS, Protocol, get_protocol
+from benchmarks.campaign.store import DEFAULT_RESULTS, ResultStore
+
+
+def pretraining_checkpoint(maker: InitMaker, init: str) -> Path:
+    """The last checkpoint of `init`'s pre-training in the campaign's work folder (made by `campaign run`)."""
+    ckpts = sorted((maker.pretrained_dir(init) / "ckpt").glob("checkpoint_epoch_*.pth"),
+                   key=lambda p: int(p.stem.rsplit("_", 1)[1]))
+    if not ckpts:
+        raise SystemExit(f"zoo: error: no pre-training checkpoint under {maker.pretrained_dir(init)}/ckpt; "
+                         f"`python -m benchmarks.campaign run --plan main --inits {init} ...` makes it")
+    return ckpts[-1]
+
+
+def benchmark_block(store: ResultStore, protocol: Protocol, init: str, ratio: float = 0.2) -> Dict:
+    """Per seed (scratch, init, machine) at `ratio` and the paired gain with its 95 % interval, from the records."""
+    records = store.records(protocol.name) if (store.root / protocol.name).is_dir() else []
+    readout = report.readout_of(protocol.name)
+    mine, scratch = report.select(records, init, ratio), report.select(records, "scratch", ratio)
+    pairs = report.paired_runs(mine, scratch, readout)
+    per_seed = {}
+    ours = {r["subset_seed"]: r for r in mine if r["subset_seed"] == r["nuisance_seed"]}
+    theirs = {r["subset_seed"]: r for r in scratch if r["subset_seed"] == r["nuisance_seed"]}
+    for seed in sorted(set(ours) & set(theirs)):
+        if report.machine(ours[seed]) == report.machine(theirs[seed]):
+            per_seed[str(seed)] = {"scratch": round(report.value(theirs[seed], readout), 2),
+                                   init: round(report.value(ours[seed], readout), 2),
+                                   "machine": report.machine(ours[seed])}
+    established = bool(pairs and pairs.get("ci95") and (pairs["ci95"][0] > 0 or pairs["ci95"][1] < 0))
+    return {"where": f"BENCHMARKS.md, protocol {protocol.name}", "protocol": protocol.name,
+            "protocol_summary": protocol.summary, "readout": report.WEIGHT_LABELS[readout],
+            "finetune": {"frames": protocol.kitti_frames, "label_ratio": ratio, "batch": protocol.batch,
+                         "steps": protocol.finetune_iters},
+            "per_seed": per_seed, "gain": report.format_pair(pairs),
+            "ci95": list(pairs["ci95"]) if pairs and pairs.get("ci95") else None,
+            "established": established}
+
+
+def gain_sentence(block: Dict, name: str = "TraIL-Det") -> str:
+    """One line: the gain the benchmark has established for this entry, or that none is."""
+    head = f"{name} − scratch on protocol {block['protocol']} ({block['protocol_summary']}): {block['gain']}"
+    if not block["per_seed"]:
+        return f"{name} has not been measured on protocol {block['protocol']}: no gain of it is established."
+    if block["established"]:
+        if block["ci95"][0] > 0:
+            return head + "; a gain is established (its 95 % interval excludes 0)."
+        return head + "; a loss is established (its 95 % interval lies below 0)."
+    if block["ci95"] is None:
+        return head + "; no gain is established (one seed gives no interval)."
+    return head + "; no gain is established (its 95 % interval includes 0)."
+
+
+def probe_lines(probe: Optional[Dict]) -> List[str]:
+    if not probe:
+        return []
+    ours = next(iter(probe))
+    others = [name for name in probe if name != ours]
+
+    def fmt(key: str) -> str:
+        return (f"{probe[ours][key]:.3f} vs " + ", ".join(f"{probe[o][key]:.3f} ({o})" for o in others))
+
+    return [f"linear probe of frozen BEV features: Car-cell AP {fmt('Car_ap')}; Car centre-offset R² "
+            f"{fmt('offset_r2')}"]
+
+
+def card_meta(protocol: Protocol, init: str, maker: InitMaker, ckpt: Path, store: ResultStore, out: Path,
+              probe: Optional[Dict], argv: Sequence[str]) -> Dict:
+    from benchmarks.campaign.inits import PRETRAIN_CFGS
+
+    run_log = maker.pretrained_dir(init) / "run.log"
+    command = run_log.read_text().splitlines()[0].lstrip("$ ").strip() if run_log.is_file() else None
+    cfg_dump = maker.pretrained_dir(init) / Path(PRETRAIN_CFGS[init]).name
+    block = benchmark_block(store, protocol, init)
+    summary = [f"pre-trained without labels by the campaign's init maker ({PRETRAIN_CFGS[init]}, "
+               f"{protocol.pretrain_iters} steps of {PRETRAIN_BATCH} scene over the {protocol.pretrain_frames // 2} "
+               f"train frames of simulator seed {protocol.pretrain_seed}); the init behind protocol "
+               f"{protocol.name}'s `{init}` rows", gain_sentence(block)] + probe_lines(probe)
+    return {
+        "made_by": [f"python -m benchmarks.campaign run --plan main --protocol {protocol.name} --inits {init} "
+                    f"--ratios 0.2 --seeds ... --commit  (makes the init once, then fine-tunes)",
+                    *( [command] if command else []),
+                    f"python -m pcdet_trail.tools.export_pretrained --ckpt <work>/inits/{maker.pretrained_dir(init).name}"
+                    f"/ckpt/{ckpt.name} --out {out}",
+                    "python -m benchmarks.campaign.zoo " + " ".join(argv)],
+        "pretraining": {"cfg_file": PRETRAIN_CFGS[init], "cfg_sets": pretrain_sets(init),
+                        "cfg": cfg_dump.read_text() if cfg_dump.is_file() else None,
+                        "fingerprint": maker.fingerprint(init),
+                        "data": f"simulated KITTI-format frames, `python -m pcdet_trail.datasets.synthetic --format "
+                                f"kitti --frames {protocol.pretrain_frames} --seed {protocol.pretrain_seed}` (the "
+                                f"train half: {protocol.pretrain_frames // 2} frames), labels never read",
+                        "seed": 0, "batch": PRETRAIN_BATCH, "steps": protocol.pretrain_iters, "threads": 1},
+        "summary": summary,
+        "probe": probe,
+        "benchmark": block,
+    }
+
+
+def make_entry(protocol_name: str, init: str, work: Path, results: Path, out: Path, probe_json: Optional[Path],
+               argv: Sequence[str] = ()) -> Dict:
+    from benchmarks.campaign.runner import Runner
+    from pcdet_trail.tools import export_pretrained
+
+    if init not in PRETRAINED_INITS:
+        raise SystemExit(f"zoo: error: --init {init}: not a self-supervised init ({', '.join(PRETRAINED_INITS)})")
+    protocol = get_protocol(protocol_name)
+    store = ResultStore(results)
+    maker = Runner(protocol, work, store).inits
+    ckpt = pretraining_checkpoint(maker, init)
+    probe = json.loads(probe_json.read_text())["results"] if probe_json is not None else None
+    meta = card_meta(protocol, init, maker, ckpt, store, out, probe, argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        meta_file = Path(tmp) / "meta.json"
+        meta_file.write_text(json.dumps(meta))
+        if export_pretrained.main(["--ckpt", str(ckpt), "--out", str(out), "--meta", str(meta_file)]) != 0:
+            raise SystemExit(f"zoo: error: exporting {ckpt} failed")
+    return json.loads(export_pretrained.card_path(out).read_text())
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    p = argparse.ArgumentParser(prog="python -m benchmarks.campaign.zoo", description=__doc__.split("\n\n")[0])
+    p.add_argument("--init", default="trail", choices=PRETRAINED_INITS)
+    p.add_argument("--protocol", default="v2_s800", choices=sorted(PROTOCOLS))
+    p.add_argument("--work", type=Path, default=Path("output/campaign"))
+    p.add_argument("--results", type=Path, default=DEFAULT_RESULTS)
+    p.add_argument("--probe", type=Path, default=None, help="probe.json of `python -m pcdet_trail.tools.probe`")
+    p.add_argument("--out", type=Path, required=True, help="model_zoo/<name>.pth.xz")
+    args = p.parse_args(argv)
+    card = make_entry(args.protocol, args.init, args.work, args.results, args.out, args.probe, argv)
+    for line in card["summary"]:
+        print(line)
+    print(f"per seed: {json.dumps(card['benchmark']['per_seed'])}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
