@@ -106,6 +106,15 @@ def test_report_from_result_files(tmp_path):
     # the val frames' part of the paired std: root mean square of 0.3 and 0.5, 0.17 / 0.577^2 = 51 %
     assert "a bootstrap std of 0.41 (the paired difference re-scored on resampled val frames, 2 pairs), 51 %" in text
     assert "| val frames (bootstrap of the paired difference re-seeded random − scratch" in text
+    for init, v in (("scratch", 30.0), ("random_reseed", 30.5)):  # one pair at 100 % of the labels
+        spec = RunSpec("v2", init, 1.0, 0, 0)
+        store.write(spec, _record(spec, v, v))
+    at_100 = report.build(store, "v2")
+    assert "- at 100% of the labels, last-epoch weights, precise BN: one pair between scratch and the re-seeded " \
+           "random init (n=1; differences +0.50)." in at_100
+    assert "paired std **0.58** mAP between scratch" in at_100  # the 20 % statement is unchanged
+    for init in ("scratch", "random_reseed"):
+        (tmp_path / "v2" / f"{RunSpec('v2', init, 1.0, 0, 0).run_id}.json").unlink()
     assert "the protocol's read-out: last-epoch weights, precise BN" in text
     nuisance_row = next(line for line in text.splitlines() if line.startswith("| nuisance seed (subset 0), weight"))
     assert "| 3 | 12.00 | **2.00** |" in nuisance_row

@@ -148,9 +148,9 @@ def noise_table(records: Sequence[Dict]) -> List[str]:
     return md
 
 
-def equal_init_pairs(records: Sequence[Dict], weights: str) -> Optional[Dict]:
+def equal_init_pairs(records: Sequence[Dict], weights: str, ratio: float = 0.2) -> Optional[Dict]:
     """Scratch against the re-seeded random init, paired by seed: two inits that must be equal."""
-    return paired_runs(select(records, "random_reseed", 0.2), select(records, "scratch", 0.2), weights)
+    return paired_runs(select(records, "random_reseed", ratio), select(records, "scratch", ratio), weights)
 
 
 def init_table(records: Sequence[Dict], ratio: float, readout: str) -> List[str]:
@@ -205,6 +205,14 @@ def power_lines(records: Sequence[Dict], protocol: str) -> List[str]:
                      f"re-scored on resampled val frames, {n} pair{'s' if n > 1 else ''}), {100 * share:.0f} % of the "
                      f"paired variance; the rest ({math.sqrt(max(0.0, p['std'] ** 2 - boot ** 2)):.2f} std) is training's.")
         out.append(line)
+    readout = readout_of(protocol)
+    for ratio in sorted({r["ratio"] for r in records} - {0.2}):
+        p = equal_init_pairs(records, readout, ratio)
+        if p is not None and p["n"]:
+            spread = f"paired std **{p['std']:.2f}** mAP" if p.get("std") is not None else "one pair"
+            out.append(f"- at {ratio:.0%} of the labels, {WEIGHT_LABELS[readout]}: {spread} between scratch and the "
+                       f"re-seeded random init (n={p['n']}; differences "
+                       f"{', '.join(f'{d:+.2f}' for d in p['diffs'])}).")
     return out
 
 

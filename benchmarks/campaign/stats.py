@@ -34,7 +34,7 @@ def paired(first: Dict[int, float], second: Dict[int, float]) -> Optional[Dict]:
         return None
     diffs = [first[k] - second[k] for k in keys]
     out = {"n": len(diffs), "mean": float(np.mean(diffs)), "std": std(diffs), "above": sum(d > 0 for d in diffs),
-           "se": None, "ci95": None}
+           "se": None, "ci95": None, "diffs": diffs}
     if len(diffs) > 1:
         out["se"] = out["std"] / math.sqrt(len(diffs))
         half = t_quantile(len(diffs)) * out["se"]
