@@ -28,12 +28,9 @@ from benchmarks.campaign.store import DEFAULT_RESULTS, ResultStore, spec_of
 
 def precision_line() -> str:
     """Which arithmetic the fine-tunings run in, and why (issue 36: bf16 stays opt-in until measured)."""
-    from pcdet_trail.utils.cpu_features import bf16_support
+    from pcdet_trail.utils.cpu_features import precision_note
 
-    support = bf16_support()
-    cpu = (f"this CPU has {', '.join(support.flags)}" if support.supported
-           else f"this CPU has no {support.missing}")
-    return (f"float32 (bf16 autocast stays opt-in until its accuracy is measured on the protocol; {cpu})")
+    return precision_note()
 
 
 def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:

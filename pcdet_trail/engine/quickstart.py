@@ -409,8 +409,11 @@ class Quickstart:
         _run(self.finetune_cmd(which), f"fine-tuning ({which})", self.runs[which])
 
     def finetune_both(self) -> None:
+        from pcdet_trail.utils.cpu_features import precision_note
+
         todo = [w for w, r in self.runs.items()
                 if not (_result_dir(r, self.finetune_epochs) / "result.txt").is_file()]
+        print(f"arithmetic: {precision_note()}", flush=True)
         if not self.parallel:
             for which in todo:
                 self.finetune(which)

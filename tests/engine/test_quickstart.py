@@ -129,7 +129,8 @@ def test_quickstart_tiny_end_to_end(tmp_path):
     for noise in QUIET_IN_CONSOLE:
         assert noise in scratch_log, noise
     _check_table(proc, out)
-    assert "ran these settings on seeds" not in proc.stdout  # 4 frames, 1 epoch: not the card's settings
+    assert "another, smaller setting" in proc.stdout  # 4 frames, 1 epoch: not the card's settings
+    assert "arithmetic: float32 (bf16 autocast stays opt-in" in proc.stdout  # which path ran, and why
     assert "protocol v2" in proc.stdout and "One run is not the result" in proc.stdout  # the campaign's figures
     pngs = {p.name for p in (out / "vis").glob("*.png")}
     assert {"ap_bars.png", "loss_finetune.png"} <= pngs and "loss_pretrain.png" not in pngs
