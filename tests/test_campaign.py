@@ -203,7 +203,9 @@ def test_smoke_campaign_end_to_end_and_resume(tmp_path, capsys):
         "result.pkl"
     smoke = get_protocol("smoke")
     data = Runner(smoke, work, ResultStore(results)).data_for(smoke.sim_seed, smoke.kitti_frames)
-    assert stats.paired_val_bootstrap(pkl, pkl, data, 3)["std"] == 0.0  # a run against itself: no val noise
+    itself = stats.paired_val_bootstrap(pkl, pkl, data, 3)
+    assert itself["std"] == 0.0  # a run against itself: no val noise
+    assert itself["corr"] is None or itself["corr"] == pytest.approx(1.0)  # never NaN in a result file
 
 
 @pytest.mark.slow

@@ -119,5 +119,6 @@ def paired_val_bootstrap(result_pkl: Path, partner_pkl: Path, data_root: Path, r
     gt, dt = _val_annos(result_pkl, data_root)
     _, partner = _val_annos(partner_pkl, data_root)
     rows = np.asarray(bootstrap_map_rows(gt, [dt, partner], replicates))
-    return {"replicates": replicates, "std": std(rows[:, 0] - rows[:, 1]),
-            "corr": float(np.corrcoef(rows[:, 0], rows[:, 1])[0, 1]) if replicates > 2 else None}
+    spread = rows.std(axis=0)
+    corr = float(np.corrcoef(rows[:, 0], rows[:, 1])[0, 1]) if replicates > 2 and spread.min() > 0 else None
+    return {"replicates": replicates, "std": std(rows[:, 0] - rows[:, 1]), "corr": corr}
