@@ -80,20 +80,28 @@ def machines(records: Sequence[Dict]) -> str:
     return ", ".join(sorted({machine(r) for r in records})) or "none"
 
 
-def paired_runs(first: Sequence[Dict], second: Sequence[Dict], weights: str) -> Optional[Dict]:
-    """first - second over the seeds (k, k) both ran on one machine (`stats.paired`), with `cross_machine`: the
-    seeds both ran, but on two machines, left out. None when no seed is shared."""
+def seed_pairs(first: Sequence[Dict], second: Sequence[Dict], weights: str) -> Tuple[Dict[int, Tuple[Dict, Dict]], int]:
+    """({k: (first's run, second's run)} for the seeds (k, k) both ran on one machine, how many shared seeds ran on
+    two machines and are left out)."""
     def seeded(runs: Sequence[Dict]) -> Dict[int, Dict]:
         return {r["subset_seed"]: r for r in runs
                 if r["subset_seed"] == r["nuisance_seed"] and value(r, weights) is not None}
 
     a, b = seeded(first), seeded(second)
     shared = sorted(set(a) & set(b))
-    if not shared:
+    same = {k: (a[k], b[k]) for k in shared if machine(a[k]) == machine(b[k])}
+    return same, len(shared) - len(same)
+
+
+def paired_runs(first: Sequence[Dict], second: Sequence[Dict], weights: str) -> Optional[Dict]:
+    """first - second over the seeds (k, k) both ran on one machine (`stats.paired`), with `cross_machine`: the
+    seeds both ran, but on two machines, left out. None when no seed is shared."""
+    same, cross = seed_pairs(first, second, weights)
+    if not same and not cross:
         return None
-    same = [k for k in shared if machine(a[k]) == machine(b[k])]
-    out = stats.paired({k: value(a[k], weights) for k in same}, {k: value(b[k], weights) for k in same}) or {"n": 0}
-    out["cross_machine"] = len(shared) - len(same)
+    out = stats.paired({k: value(x, weights) for k, (x, _) in same.items()},
+                       {k: value(y, weights) for k, (_, y) in same.items()}) or {"n": 0}
+    out["cross_machine"] = cross
     return out
 
 

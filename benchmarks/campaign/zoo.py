@@ -18,7 +18,7 @@ import tempfile
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
-from benchmarks.campaign import report, stats
+from benchmarks.campaign import report
 from benchmarks.campaign.inits import PRETRAIN_BATCH, PRETRAINED_INITS, InitMaker, pretrain_sets
 from benchmarks.campaign.protocols import PROTOCOLS, Protocol, get_protocol
 from benchmarks.campaign.store import DEFAULT_RESULTS, ResultStore
@@ -40,14 +40,9 @@ def benchmark_block(store: ResultStore, protocol: Protocol, init: str, ratio: fl
     readout = report.readout_of(protocol.name)
     mine, scratch = report.select(records, init, ratio), report.select(records, "scratch", ratio)
     pairs = report.paired_runs(mine, scratch, readout)
-    per_seed = {}
-    ours = {r["subset_seed"]: r for r in mine if r["subset_seed"] == r["nuisance_seed"]}
-    theirs = {r["subset_seed"]: r for r in scratch if r["subset_seed"] == r["nuisance_seed"]}
-    for seed in sorted(set(ours) & set(theirs)):
-        if report.machine(ours[seed]) == report.machine(theirs[seed]):
-            per_seed[str(seed)] = {"scratch": round(report.value(theirs[seed], readout), 2),
-                                   init: round(report.value(ours[seed], readout), 2),
-                                   "machine": report.machine(ours[seed])}
+    per_seed = {str(seed): {"scratch": round(report.value(theirs, readout), 2),
+                            init: round(report.value(ours, readout), 2), "machine": report.machine(ours)}
+                for seed, (ours, theirs) in report.seed_pairs(mine, scratch, readout)[0].items()}
     established = bool(pairs and pairs.get("ci95") and (pairs["ci95"][0] > 0 or pairs["ci95"][1] < 0))
     return {"where": f"BENCHMARKS.md, protocol {protocol.name}", "protocol": protocol.name,
             "protocol_summary": protocol.summary, "readout": report.WEIGHT_LABELS[readout],
