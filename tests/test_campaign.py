@@ -168,6 +168,8 @@ def test_smoke_campaign_end_to_end_and_resume(tmp_path, capsys):
         # the weight average is evaluated too, and both with precise BatchNorm statistics
         assert set(record["metrics"]) == {"final", "ema", "final_pbn", "ema_pbn"}
         assert record["metrics"]["final"]["bootstrap"]["replicates"] == 2
+        curves = record["metrics"]["final_pbn"]["ap_by_iou"]  # every evaluation scored at each IoU threshold
+        assert len(curves["3d"]["Car"]) == len(curves["thresholds"]) == 19
         assert "<work>" in record["command"] and str(work) not in record["command"]
         assert "OPTIMIZATION.EMA_DECAY 0.99" in record["command"]
         assert record["code_version"] == runner.code_version()  # the commit the run trained with
@@ -429,3 +431,60 @@ def test_repeat_and_own_init_are_bit_identical_at_one_thread(tmp_path):
     other = repeat.short_run(run, RunSpec("smoke", "scratch", 0.2, 1, 1), tmp_path / "other", 4, other_init)
     plain = tmp_path / "repeat" / "own_init_seed1" / "scratch" / "ckpt" / "checkpoint_epoch_4.pth"
     assert repeat.max_weight_difference(other, plain) > 0
+
+
+def _kitti_cars(shift_x: float = 0.0, frames: int = 20):
+    """(gt, dt) KITTI annos: `frames` x 4 easy 4 m cars, each detected once, the detection `shift_x` m along its
+    length (3D IoU (4 - shift) / (4 + shift))."""
+    def frame(dx, scores):
+        xs = np.array([-9.0, -3.0, 3.0, 9.0])
+        return {"name": np.array(["Car"] * 4), "truncated": np.zeros(4), "occluded": np.zeros(4),
+                "alpha": np.zeros(4), "bbox": np.array([[50 + 300 * s, 100, 150 + 300 * s, 150] for s in range(4)],
+                                                       dtype=np.float64),
+                "dimensions": np.tile([4.0, 1.5, 1.6], (4, 1)),
+                "location": np.stack([xs + dx, np.full(4, 1.65), np.full(4, 20.0)], axis=1),
+                "rotation_y": np.zeros(4), "score": np.asarray(scores, dtype=np.float64)}
+    gt = [frame(0.0, np.ones(4)) for _ in range(frames)]
+    dt = [frame(shift_x, 1.0 - 0.01 * (4 * f + np.arange(4))) for f in range(frames)]
+    return gt, dt
+
+
+def test_ap_by_iou_follows_the_overlap_and_endpoints_read_it():
+    from benchmarks.campaign import endpoints
+
+    exact = endpoints.ap_by_iou_of_annos(*_kitti_cars(0.0))
+    assert exact["thresholds"][0] == 0.05 and exact["thresholds"][-1] == 0.95
+    assert all(v == pytest.approx(100.0) for v in exact["3d"]["Car"]) and exact["3d"]["Car"] == exact["bev"]["Car"]
+    shifted = endpoints.ap_by_iou_of_annos(*_kitti_cars(1.2))  # IoU 2.8 / 5.2 = 0.538
+    assert [ap for ap in shifted["3d"]["Car"]] == pytest.approx([100.0 if t < 0.538 else 0.0
+                                                                 for t in shifted["thresholds"]])
+    assert all(v == 0.0 for v in shifted["3d"]["Cyclist"])  # no Cyclist in the set
+    m = {"mAP_3d_R40": 50.0, "ap": {"Car": {"3d_R40": [0.0, 40.0, 0.0]}}, "ap_by_iou": shifted}
+    # mean over 0.5, 0.55, ..., 0.8: a match at 0.5 only
+    assert endpoints.ENDPOINTS["Car 3D AP, mean over IoU 0.5–0.8"](m) == pytest.approx(100.0 / 7)
+    assert endpoints.ENDPOINTS["Car 3D AP @0.7"](m) == 40.0 and endpoints.ENDPOINTS["Car 3D AP @0.5"](m) == 100.0
+    assert endpoints.ENDPOINTS["Car 3D AP @0.5"]({"mAP_3d_R40": 1.0}) is None  # no curves: no value
+
+
+def test_endpoint_table_pairs_the_controls_per_endpoint(tmp_path):
+    store = ResultStore(tmp_path)
+    grid = [0.5, 0.7]
+    car = {("scratch", 0): (90.0, 60.0), ("scratch", 1): (92.0, 70.0),
+           ("random_reseed", 0): (90.0, 63.0), ("random_reseed", 1): (92.0, 66.0),
+           ("supervised", 0): (91.0, 72.0), ("supervised", 1): (93.0, 80.0)}
+    for (init, k), (at5, at7) in car.items():
+        spec = RunSpec("v2", init, 0.2, k, k)
+        record = _record(spec, at7, at7, Car=at7)
+        record["metrics"]["final_pbn"]["ap_by_iou"] = {
+            "thresholds": grid, "3d": {"Car": [at5, at7], "Pedestrian": [0.0, 0.0], "Cyclist": [0.0, 0.0]},
+            "bev": {"Car": [at5, at7], "Pedestrian": [0.0, 0.0], "Cyclist": [0.0, 0.0]}}
+        store.write(spec, record)
+    text = report.build(store, "v2")
+    assert "Which number separates the controls (20% labels" in text
+    row = next(line for line in text.splitlines() if line.startswith("| Car 3D AP @0.7 |"))
+    # negative control +3 / -4 -> rms 3.54; positive +12 / +10 -> gain 11, 3.11 noise stds
+    assert "| 65.00 ± 7.07 (n=2) | +3.0 -4.0 | 3.54 | +12.0 +10.0 | 11.00 | +3.11 |" in row
+    row = next(line for line in text.splitlines() if line.startswith("| Car 3D AP @0.5 |"))
+    assert "| +0.0 +0.0 | 0.00 | +1.0 +1.0 | 1.00 | n/a |" in row  # zero noise: no ratio
+    row = next(line for line in text.splitlines() if line.startswith("| Car 3D AP, mean over IoU 0.5–0.8 |"))
+    assert "| 78.00 ± 4.24 (n=2) | +1.5 -2.0 | 1.77 | +6.5 +5.5 | 6.00 | +3.39 |" in row

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
 from benchmarks.campaign import stats
+from benchmarks.campaign.endpoints import endpoint_table
 from benchmarks.campaign.plan import INITS
 from benchmarks.campaign.protocols import PRECISION_SIBLING, PROTOCOLS, SCHEDULE_FAMILY
 from benchmarks.campaign.store import REPO, ResultStore
@@ -315,6 +316,8 @@ def build(store: ResultStore, protocol: str) -> str:
         table = init_table(records, ratio, readout_of(protocol))
         if table:
             md += table + [""]
+    for ratio in sorted({r["ratio"] for r in records}):
+        md += endpoint_table(records, readout_of(protocol), ratio)
     md += schedule_table(store, protocol)
     md += precision_table(store, protocol)
     md += fit_table(records, readout_of(protocol))

@@ -217,6 +217,7 @@ class Runner:
                     metrics[weights]["bootstrap"] = stats.val_bootstrap(
                         self.eval_dir(spec, weights) / "result.pkl",
                         self.data_for(self.protocol.sim_seed, self.protocol.kitti_frames), self.bootstrap)
+        self.add_ap_by_iou(spec, metrics)
         if "final" not in metrics:
             raise SystemExit(f"campaign: error: {spec.run_id}: no {self.eval_dir(spec, 'final')}/result.txt after "
                              f"training (see {self.run_dir(spec) / 'run.log'})")
@@ -234,6 +235,21 @@ class Runner:
                 "cfg_sha256": cfg_sha256(args), "wall_s": round(wall, 1),
                 "finished": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), **machine_facts()}
 
+
+    def add_ap_by_iou(self, spec: RunSpec, metrics: Dict) -> bool:
+        """metrics[w]['ap_by_iou'] (`endpoints.ap_by_iou`) for each evaluation whose predictions are here and that
+        lacks it; True when one was added."""
+        from benchmarks.campaign.endpoints import ap_by_iou
+
+        changed = False
+        for weights, m in metrics.items():
+            pkl = self.eval_dir(spec, weights) / "result.pkl" if weights in ("final", "ema", "final_pbn",
+                                                                             "ema_pbn") else None
+            if pkl is None or "ap_by_iou" in m or not pkl.is_file():
+                continue
+            m["ap_by_iou"] = ap_by_iou(pkl, self.data_for(self.protocol.sim_seed, self.protocol.kitti_frames))
+            changed = True
+        return changed
 
     def train_loss_end(self, spec: RunSpec) -> Optional[float]:
         """The mean training loss over the last 10 % of the run's steps (`train/loss` of its scalars file): how
