@@ -488,3 +488,44 @@ def test_endpoint_table_pairs_the_controls_per_endpoint(tmp_path):
     assert "| +0.0 +0.0 | 0.00 | +1.0 +1.0 | 1.00 | n/a |" in row  # zero noise: no ratio
     row = next(line for line in text.splitlines() if line.startswith("| Car 3D AP, mean over IoU 0.5–0.8 |"))
     assert "| 78.00 ± 4.24 (n=2) | +1.5 -2.0 | 1.77 | +6.5 +5.5 | 6.00 | +3.39 |" in row
+
+
+def test_scratch_jitter_is_scratchs_own_backbone_nudged_by_rounding_size(tmp_path, monkeypatch):
+    """The chaos control: scratch's seeded backbone with weights x (1 + 1e-6 N(0, 1)); buffers and the head untouched,
+    one file per nuisance seed, the same nudge every time."""
+    from benchmarks.campaign import inits
+
+    gen = torch.Generator().manual_seed(0)
+    state = {"backbone_3d.conv_input.0.weight": torch.randn(64, 3, generator=gen),
+             "backbone_3d.conv_input.1.running_var": torch.rand(8, generator=gen) + 0.5,
+             "backbone_3d.conv_input.1.num_batches_tracked": torch.tensor(0),
+             "backbone_2d.blocks.0.1.weight": torch.randn(16, generator=gen),
+             "dense_head.conv_cls.weight": torch.randn(4, generator=gen)}
+    built = []
+    monkeypatch.setattr(inits, "random_backbone_state", lambda cfg, data, seed: built.append(seed) or dict(state))
+    maker = inits.InitMaker(tmp_path / "work", get_protocol("smoke"), lambda s, f: tmp_path, lambda *a: 0.0)
+    path = maker.make(RunSpec("smoke", "scratch_jitter", 0.2, 5, 3))
+    assert built == [3]  # scratch's own build: the run's nuisance seed
+    loaded = torch.load(path, map_location="cpu", weights_only=False)["model_state"]
+    assert set(loaded) == {k for k in state if not k.startswith("dense_head")}
+    for key in ("backbone_3d.conv_input.0.weight", "backbone_2d.blocks.0.1.weight"):
+        rel = (loaded[key].double() / state[key].double() - 1.0).abs()
+        assert 0 < rel.max() < 1e-5 and rel.mean() > 1e-7, key  # nudged, by about 1e-6
+    assert torch.equal(loaded["backbone_3d.conv_input.1.running_var"], state["backbone_3d.conv_input.1.running_var"])
+    assert maker.make(RunSpec("smoke", "scratch_jitter", 0.2, 0, 3)) == path and built == [3]  # made once
+    again = inits.jittered(state, inits.JITTER_OFFSET + 3)
+    assert torch.equal(again["backbone_3d.conv_input.0.weight"], loaded["backbone_3d.conv_input.0.weight"])
+    assert "scratch_jitter" in report.LABELS and maker.fingerprint("scratch_jitter") is None
+
+
+def test_endpoint_table_adds_the_chaos_control_where_it_ran(tmp_path):
+    store = ResultStore(tmp_path)
+    for init, k, v in (("scratch", 0, 60.0), ("scratch", 1, 70.0), ("random_reseed", 0, 63.0),
+                       ("random_reseed", 1, 66.0), ("supervised", 0, 72.0), ("scratch_jitter", 1, 72.0)):
+        spec = RunSpec("v2", init, 0.2, k, k)
+        store.write(spec, _record(spec, v, v, Car=v))
+    text = report.build(store, "v2")
+    assert "| endpoint | scratch | negative control − scratch | noise | chaos control − scratch | its rms |" in text
+    row = next(line for line in text.splitlines() if line.startswith("| Car 3D AP @0.7 |"))
+    assert "| +3.0 -4.0 | 3.54 | +2.0 | 2.00 | +12.0 | 12.00 | +3.39 |" in row
+    assert "| Chaos control: scratch's own backbone nudged by 1e-6 |" in text  # its row in the init table

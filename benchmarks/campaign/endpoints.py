@@ -89,13 +89,19 @@ def endpoint_value(record: Dict, weights: str, endpoint: str) -> Optional[float]
     return None if metrics is None else ENDPOINTS[endpoint](metrics)
 
 
+def _rms(p: Optional[Dict]) -> Optional[float]:
+    return None if p is None else float(np.sqrt(np.mean(np.square(p["diffs"]))))
+
+
 def endpoint_table(records: Sequence[Dict], weights: str, ratio: float) -> List[str]:
-    """Per endpoint: scratch's spread, the paired std of the negative control (re-seeded random - scratch: inits that
-    must be equal), the positive control's paired gain, and gain / noise (how many noise stds the gain is).
-    The noise is the root mean square of those differences (their true mean is 0), so one pair already gives it."""
+    """Per endpoint: scratch's spread, the paired differences of the negative control (re-seeded random - scratch:
+    inits that must be equal) and, where it ran, of the chaos control (scratch's own backbone nudged by 1e-6), the
+    positive control's paired gain, and gain / noise (how many noise stds the gain is). The noise is the root mean
+    square of the negative control's differences (their true mean is 0), so one pair already gives it."""
     from benchmarks.campaign import report, stats
 
     scratch = report.select(records, "scratch", ratio, same_seeds=True)
+    chaos = bool(report.select(records, "scratch_jitter", ratio))
     rows = []
     for name in ENDPOINTS:
         def pair(init: str) -> Optional[Dict]:
@@ -105,23 +111,25 @@ def endpoint_table(records: Sequence[Dict], weights: str, ratio: float) -> List[
             keep = [k for k in same if a[k] is not None and b[k] is not None]
             return stats.paired({k: a[k] for k in keep}, {k: b[k] for k in keep})
 
-        neg, pos = pair("random_reseed"), pair("supervised")
+        def diffs(p: Optional[Dict]) -> str:
+            return "n/a" if p is None else " ".join(f"{d:+.1f}" for d in p["diffs"])
+
+        neg, pos, jit = pair("random_reseed"), pair("supervised"), pair("scratch_jitter")
         if neg is None and pos is None:
             continue
         levels = [v for v in (endpoint_value(r, weights, name) for r in scratch) if v is not None]
-        noise = None if neg is None else float(np.sqrt(np.mean(np.square(neg["diffs"]))))
+        noise = _rms(neg)
         gain = None if pos is None else pos["mean"]
         ratio_text = "n/a" if noise is None or gain is None or noise == 0 else f"{gain / noise:+.2f}"
         spread = f" ± {stats.std(levels):.2f}" if len(levels) > 1 else ""
-        rows.append(f"| {name} | {report._fmt(stats.mean(levels))}{spread} (n={len(levels)}) | "
-                    + ("n/a" if neg is None else " ".join(f"{d:+.1f}" for d in neg["diffs"]))
-                    + f" | {report._fmt(noise)} | "
-                    + ("n/a" if pos is None else " ".join(f"{d:+.1f}" for d in pos["diffs"]))
-                    + f" | {report._fmt(gain)} | {ratio_text} |")
+        chaos_cells = f" {diffs(jit)} | {report._fmt(_rms(jit))} |" if chaos else ""
+        rows.append(f"| {name} | {report._fmt(stats.mean(levels))}{spread} (n={len(levels)}) | {diffs(neg)} | "
+                    f"{report._fmt(noise)} |{chaos_cells} {diffs(pos)} | {report._fmt(gain)} | {ratio_text} |")
     if not rows:
         return []
+    chaos_head = (" chaos control − scratch | its rms |", "---|---:|") if chaos else ("", "")
     return [f"Which number separates the controls ({ratio:.0%} labels, {report.WEIGHT_LABELS[weights]}; pairs of one "
             "machine; noise = root mean square of the negative control's paired differences, which should be 0; "
             "endpoints other than the official ones need `ap_by_iou`, i.e. the run's predictions, `posthoc`):", "",
-            "| endpoint | scratch | negative control − scratch | noise | positive control − scratch | gain | "
-            "gain / noise |", "|---|---:|---|---:|---|---:|---:|"] + rows + [""]
+            f"| endpoint | scratch | negative control − scratch | noise |{chaos_head[0]} positive control − scratch | "
+            "gain | gain / noise |", f"|---|---:|---|---:|{chaos_head[1]}---|---:|---:|"] + rows + [""]

@@ -18,6 +18,11 @@
 * `pointcontrast` / `depthcontrast` / `occupancy_mae`: the peer methods (`pcdet_trail/peers/`), each its shipped
   CPU-size cfg (`PRETRAIN_CFGS`, `cfgs/peer_models/`) pre-trained exactly as `trail` (same frames, steps, batch,
   seed), fingerprinted the same way.
+* `scratch_jitter` (the chaos control): scratch's *own* initial backbone (the same seeded build as scratch at the
+  run's nuisance seed) with every weight of `backbone_3d` / `backbone_2d` multiplied by 1 + 1e-6 N(0, 1) (torch seed
+  2000 + the nuisance seed; ~8 float32 ulps, BatchNorm buffers untouched). A pair with scratch then differs by a
+  rounding-sized nudge only: if it spreads as far as the re-seeded random backbone, the noise is training's
+  sensitivity (chaos), which no choice of init can pair away; if it stays near 0, the random draw itself matters.
 * `trail_3d` / `trail_2d` (which module carries what the init does): TraIL-Det's `backbone_3d` alone, or its
   `backbone_2d` alone; the other module keeps the run's own random init, which is scratch's at the same seeds
   (the model is built under the run's seed before the checkpoint loads). A pair with scratch then differs in one
@@ -35,6 +40,7 @@ from benchmarks.campaign.protocols import Protocol
 
 TRANSFERRED_MODULES = ("backbone_3d", "backbone_2d")
 RESEED_OFFSET = 1000
+JITTER_OFFSET, JITTER_SCALE = 2000, 1e-6  # scratch_jitter: torch seed offset, relative size of the nudge
 PRETRAIN_CFG = "cfgs/trail_models/second_tiny_kitti.yaml"  # the pre-training of detector_cfg's backbone
 PRETRAIN_BATCH = 1  # scenes per step (each gives two views)
 
@@ -137,11 +143,14 @@ class InitMaker:
             return self.supervised()
         if spec.init == "random_reseed":
             return self.random_reseed(spec.nuisance_seed)
+        if spec.init == "scratch_jitter":
+            return self.scratch_jitter(spec.nuisance_seed)
         if spec.init in PRETRAINED_INITS:
             return self.pretrained(spec.init)
         if spec.init in PARTIAL_INITS:
             return self.partial(spec.init)
         raise SystemExit(f"campaign: error: init '{spec.init}' has no maker (scratch, supervised, random_reseed, "
+                         f"scratch_jitter, "
                          f"{', '.join(PRETRAINED_INITS + tuple(PARTIAL_INITS))})")
 
     def fingerprint(self, init: str) -> Optional[str]:
@@ -209,3 +218,28 @@ class InitMaker:
         data = self.data_for(self.protocol.sim_seed, self.protocol.kitti_frames)
         state = random_backbone_state(self.protocol.detector_cfg, data, seed)
         return write_backbone(state, backbone, {"epoch": 0, "it": 0})
+
+    def scratch_jitter(self, nuisance_seed: int) -> Path:
+        backbone = self.work / "inits" / f"scratch_jitter_{nuisance_seed}" / "backbone.pth"
+        if backbone.is_file():
+            return backbone
+        data = self.data_for(self.protocol.sim_seed, self.protocol.kitti_frames)
+        state = jittered(random_backbone_state(self.protocol.detector_cfg, data, nuisance_seed),
+                         JITTER_OFFSET + nuisance_seed)
+        return write_backbone(state, backbone, {"epoch": 0, "it": 0})
+
+
+def jittered(state: Dict, seed: int, scale: float = JITTER_SCALE) -> Dict:
+    """`state` with every floating parameter of the transferred modules times 1 + scale N(0, 1) (BatchNorm running
+    statistics and counters, i.e. `running_*` / `num_batches_tracked`, left as they are)."""
+    import torch
+
+    gen = torch.Generator().manual_seed(seed)
+    out = {}
+    for key, value in state.items():
+        is_buffer = key.rsplit(".", 1)[-1].startswith(("running_", "num_batches_tracked"))
+        if key.split(".")[0] in TRANSFERRED_MODULES and value.is_floating_point() and not is_buffer:
+            noise = torch.randn(value.shape, generator=gen, dtype=torch.float64)
+            value = (value.double() * (1.0 + scale * noise)).to(value.dtype)
+        out[key] = value
+    return out

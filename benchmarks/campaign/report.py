@@ -42,7 +42,8 @@ LABELS = {"scratch": "Scratch", "supervised": "Positive control: backbone traine
           "trail": "TraIL-Det", "trail_pc_views": "TraIL-Det, ProposalContrast's views (flips, any yaw)",
           "proposalcontrast": "ProposalContrast", "pointcontrast": "PointContrast",
           "depthcontrast": "DepthContrast", "occupancy_mae": "Occupancy-MAE",
-          "trail_3d": "TraIL-Det's backbone_3d only", "trail_2d": "TraIL-Det's backbone_2d only"}
+          "trail_3d": "TraIL-Det's backbone_3d only", "trail_2d": "TraIL-Det's backbone_2d only",
+          "scratch_jitter": "Chaos control: scratch's own backbone nudged by 1e-6"}
 
 
 def value(record: Dict, weights: str = "final", cls: Optional[str] = None) -> Optional[float]:
