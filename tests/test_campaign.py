@@ -529,3 +529,29 @@ def test_endpoint_table_adds_the_chaos_control_where_it_ran(tmp_path):
     row = next(line for line in text.splitlines() if line.startswith("| Car 3D AP @0.7 |"))
     assert "| +3.0 -4.0 | 3.54 | +2.0 | 2.00 | +12.0 | 12.00 | +3.39 |" in row
     assert "| Chaos control: scratch's own backbone nudged by 1e-6 |" in text  # its row in the init table
+
+
+def test_welch_matches_scipy_and_the_pool_column_stays_on_one_machine(tmp_path):
+    from scipy.stats import ttest_ind
+
+    a, b = [76.33, 75.37, 74.9], [67.47, 75.20, 69.61, 71.0]
+    w = stats.welch(a, b)
+    ref = ttest_ind(a, b, equal_var=False)
+    assert w["mean"] == pytest.approx(np.mean(a) - np.mean(b))
+    assert w["mean"] / w["se"] == pytest.approx(ref.statistic)
+    lo, hi = ref.confidence_interval(0.95)
+    assert w["ci95"] == pytest.approx((lo, hi)) and w["n"] == (3, 4)
+    assert stats.welch([1.0], b) is None and stats.welch([1.0, 1.0], [2.0, 2.0]) is None
+    store = ResultStore(tmp_path)
+    runs = [("scratch", 0, 60.0, "A"), ("scratch", 1, 70.0, "A"), ("scratch", 2, 65.0, "A"), ("scratch", 3, 99.0, "B"),
+            ("supervised", 0, 74.0, "A"), ("supervised", 1, 76.0, "A")]
+    for init, k, v, cpu in runs:
+        spec = RunSpec("v2", init, 0.2, k, k)
+        store.write(spec, _record(spec, v, v, cpu=f"cpu {cpu}"))
+    row = next(line for line in report.build(store, "v2").splitlines() if line.startswith("| Positive control"))
+    # 75 vs (60, 70, 65) on machine A; machine B's 99 stays out of the pool
+    assert row.endswith(stats.format_welch(stats.welch([74.0, 76.0], [60.0, 70.0, 65.0])) + " |")
+    assert "+10.00 ± 3.06 SE" in row and "(2 vs 3 runs)" in row
+    # the unpaired design's power: 2 sqrt(5^2 / 20 + 1.414^2 / 5) = 2.57
+    assert "scratch spreads 5.00 (n=3), the positive control 1.41 (n=2); a pool of 20 scratch runs, shared by every " \
+           "init, and 5 runs per pre-trained init would resolve ±2.57 mAP" in report.build(store, "v2")

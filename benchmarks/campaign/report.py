@@ -107,6 +107,24 @@ def paired_runs(first: Sequence[Dict], second: Sequence[Dict], weights: str) -> 
     return out
 
 
+def pooled_runs(first: Sequence[Dict], scratch: Sequence[Dict], weights: str) -> Optional[Dict]:
+    """first's runs against every scratch run of the same machine (any seeds), unpaired (`stats.welch`): where a
+    random start spreads far more than a pre-trained one, a scratch pool shared by every init beats pairing by seed.
+    The machine is the one holding most of first's runs (`machine`), so no mean mixes two ISAs' rounding."""
+    mine = [r for r in first if value(r, weights) is not None]
+    if not mine:
+        return None
+    counts: Dict[str, int] = {}
+    for r in mine:
+        counts[machine(r)] = counts.get(machine(r), 0) + 1
+    where = max(sorted(counts), key=lambda m: counts[m])
+    pool = [value(r, weights) for r in scratch if machine(r) == where and value(r, weights) is not None]
+    out = stats.welch([value(r, weights) for r in mine if machine(r) == where], pool)
+    if out is not None:
+        out["machine"] = where
+    return out
+
+
 def format_pair(p: Optional[Dict]) -> str:
     """`stats.format_paired`, saying how many cross-machine pairs were left out."""
     if p is None:
@@ -169,8 +187,9 @@ def init_table(records: Sequence[Dict], ratio: float, readout: str) -> List[str]
         return []
     shown = present(records)
     md = [f"| init ({ratio:.0%} labels) | " + " | ".join(f"mAP, {WEIGHT_LABELS[w]}" for w in shown)
-          + f" | − scratch ({WEIGHT_LABELS[readout]}), paired by seed | share of the positive control's gain |",
-          "|---|" + "---:|" * len(shown) + "---|---:|"]
+          + f" | − scratch ({WEIGHT_LABELS[readout]}), paired by seed | share of the positive control's gain "
+          "| − scratch pool (its machine's scratch runs, unpaired, Welch) |",
+          "|---|" + "---:|" * len(shown) + "---|---:|---|"]
     scratch = select(records, "scratch", ratio)
     positive = paired_runs(select(records, "supervised", ratio), scratch, readout)
     for init in inits:
@@ -184,8 +203,10 @@ def init_table(records: Sequence[Dict], ratio: float, readout: str) -> List[str]
         share = "0 %" if init == "scratch" else "n/a"
         if diff and diff["n"] and positive and positive["n"] and positive["mean"] > 0:
             share = f"{100 * diff['mean'] / positive['mean']:.0f} %"
+        pooled = "—" if init == "scratch" else stats.format_welch(pooled_runs(select(records, init, ratio), scratch,
+                                                                               readout))
         md.append(f"| {LABELS.get(init, init)} | " + " | ".join(cells) + " | "
-                  + ("—" if init == "scratch" else format_pair(diff)) + f" | {share} |")
+                  + ("—" if init == "scratch" else format_pair(diff)) + f" | {share} | {pooled} |")
     return md
 
 
@@ -216,6 +237,9 @@ def power_lines(records: Sequence[Dict], protocol: str) -> List[str]:
                      f"paired variance; the rest ({math.sqrt(max(0.0, p['std'] ** 2 - boot ** 2)):.2f} std) is training's.")
         out.append(line)
     readout = readout_of(protocol)
+    pool = pool_design_line(records, readout)
+    if pool:
+        out.append(pool)
     for ratio in sorted({r["ratio"] for r in records} - {0.2}):
         p = equal_init_pairs(records, readout, ratio)
         if p is not None and p["n"]:
@@ -224,6 +248,26 @@ def power_lines(records: Sequence[Dict], protocol: str) -> List[str]:
                        f"re-seeded random init (n={p['n']}; differences "
                        f"{', '.join(f'{d:+.2f}' for d in p['diffs'])}).")
     return out
+
+
+def pool_design_line(records: Sequence[Dict], weights: str, ratio: float = 0.2, pool: int = 20,
+                     per_init: int = 5) -> Optional[str]:
+    """The unpaired design's power from the measured spreads of one machine: a scratch pool of `pool` runs, shared
+    by every init, against `per_init` runs of a pre-trained init (spread: the positive control's)."""
+    sup = pooled_runs(select(records, "supervised", ratio), select(records, "scratch", ratio), weights)
+    if sup is None:
+        return None
+    where = sup["machine"]
+    s_vals = [value(r, weights) for r in select(records, "scratch", ratio) if machine(r) == where]
+    p_vals = [value(r, weights) for r in select(records, "supervised", ratio) if machine(r) == where]
+    s_std, p_std = stats.std([v for v in s_vals if v is not None]), stats.std([v for v in p_vals if v is not None])
+    if s_std is None or p_std is None:
+        return None
+    half = 2.0 * math.sqrt(s_std ** 2 / pool + p_std ** 2 / per_init)
+    return (f"- unpaired, against a scratch pool ({WEIGHT_LABELS[weights]}, {where}): scratch spreads "
+            f"{s_std:.2f} (n={len(s_vals)}), the positive control {p_std:.2f} (n={len(p_vals)}); a pool of {pool} "
+            f"scratch runs, shared by every init, and {per_init} runs per pre-trained init would resolve "
+            f"±{half:.2f} mAP (2 SE), if an init spreads like the positive control.")
 
 
 def schedule_table(store: ResultStore, protocol: str) -> List[str]:

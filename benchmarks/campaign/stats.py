@@ -42,6 +42,31 @@ def paired(first: Dict[int, float], second: Dict[int, float]) -> Optional[Dict]:
     return out
 
 
+def welch(first: Sequence[float], second: Sequence[float]) -> Optional[Dict]:
+    """mean(first) - mean(second) of two independent samples: n's, mean, SE, Welch-Satterthwaite degrees of freedom
+    and the 95 % t interval (None under two values in either sample, or with no spread at all)."""
+    a, b = np.asarray(first, dtype=np.float64), np.asarray(second, dtype=np.float64)
+    if len(a) < 2 or len(b) < 2:
+        return None
+    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    if va + vb == 0:
+        return None
+    se = math.sqrt(va + vb)
+    dof = (va + vb) ** 2 / ((va ** 2 / (len(a) - 1) if va else 0.0) + (vb ** 2 / (len(b) - 1) if vb else 0.0))
+    from scipy.stats import t
+
+    half = float(t.ppf(0.975, dof)) * se
+    diff = float(a.mean() - b.mean())
+    return {"n": (len(a), len(b)), "mean": diff, "se": se, "dof": float(dof), "ci95": (diff - half, diff + half)}
+
+
+def format_welch(w: Optional[Dict]) -> str:
+    if w is None:
+        return "n/a"
+    lo, hi = w["ci95"]
+    return f"{w['mean']:+.2f} ± {w['se']:.2f} SE, 95 % [{lo:+.2f}, {hi:+.2f}] ({w['n'][0]} vs {w['n'][1]} runs)"
+
+
 def resolvable(paired_std: float, n: int) -> float:
     """The smallest true difference that n paired seeds put 2 standard errors from 0: 2 S / sqrt(n)."""
     return 2.0 * paired_std / math.sqrt(n)
