@@ -179,6 +179,37 @@ def test_sparse_conv_under_autocast(backend, channels):
         assert _rel(out, ref) > 0
 
 
+@pytest.mark.parametrize("conv_kind", ["subm", "strided"])
+def test_bf16_rows_equal_the_per_offset_casts(conv_kind, monkeypatch):
+    """The wide layers' bf16 path (input cast once, bf16 rows moved, GEMMs over bucketed row counts) gives what
+    casting each gathered block did: forward and both gradients bit for bit, with row counts below, at and above
+    the bucket size."""
+    from pcdet_trail.ops import _numba
+    from pcdet_trail.ops.spconv import functional
+
+    if not _numba.use_kernels(CPU):
+        pytest.skip("numba kernels are switched off (PCDET_TRAIL_NO_NUMBA) or numba is missing")
+    monkeypatch.setattr(functional, "ROW_BUCKET", 32)
+    torch.manual_seed(0)
+    if conv_kind == "subm":
+        conv = spconv.SubMConv3d(32, 48, 3, bias=False, indice_key="k")
+    else:
+        conv = spconv.SparseConv3d(32, 48, 3, stride=2, padding=1, bias=False)
+    x = _sparse_input(32)
+    book = conv._rulebook(x, dict(x.indice_dict))
+    counts = np.diff(np.asarray(book.pair_ptr))
+    assert (counts % 32 != 0).any() and counts.max() > 32  # padded and multi-bucket offsets both occur
+    results = {}
+    for rows in (False, True):
+        monkeypatch.setattr(functional, "BF16_ROWS", rows)
+        feats = x.features.clone().requires_grad_(True)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = sparse_conv_features(feats, conv.weight, book, backend="numba")
+        results[rows] = (out, *torch.autograd.grad(out.square().sum(), (feats, conv.weight)))
+    for old, new in zip(results[False], results[True]):
+        assert torch.equal(old, new)
+
+
 # -------------------------------------------------------------------------------------------- evaluation
 def test_eval_utils_honours_use_amp(second, tmp_path, monkeypatch):
     from pcdet_trail.engine import eval_utils

@@ -326,6 +326,23 @@ def scatter_add_rows(y, rows, start, end, out):
             out_row[c] += y_row[c]
 
 
+@njit(cache=True)
+def scatter_add_bf16_rows(y16, rows, start, end, out):
+    """out[rows[start + j]] += float32(y[j]) for j < end - start, in order; y16 holds bfloat16 values as their int16
+    bit patterns (a bf16 tensor viewed as int16: numba has no bf16), out is float32. A bf16 value is the top half
+    of a float32, so widening it is exact: the sums equal `scatter_add_rows` over the same values in float32."""
+    c_out = out.shape[1]
+    bits = np.empty(c_out, dtype=np.uint32)
+    vals = bits.view(np.float32)
+    for p in range(start, end):
+        y_row = y16[p - start]
+        for c in range(c_out):
+            bits[c] = np.uint32(np.int64(y_row[c]) & 0xFFFF) << np.uint32(16)
+        out_row = out[rows[p]]
+        for c in range(c_out):
+            out_row[c] += vals[c]
+
+
 @njit(cache=True, fastmath=_FASTMATH)
 def conv_grads(x, g, w_t, src, dst, ptr, grad_x, gw, want_x, want_w):
     """Both gradients of out[dst[p]] += x[src[p]] @ w[k] in one walk over the pairs (narrow layers).

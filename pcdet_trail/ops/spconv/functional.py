@@ -129,6 +129,8 @@ def _apply_pairs(x: torch.Tensor, w: torch.Tensor, src: np.ndarray, dst: np.ndar
         kernels.gather_gemm_scatter(x.numpy(), w.numpy(), src, dst, ptr, out.numpy())
         return out
     w_low = w.to(low) if low is not None else w
+    if low is not None and BF16_ROWS:
+        return _apply_pairs_bf16_rows(x, w_low, src, dst, ptr, centre, num_out)
     if centre is not None:  # SubM: the identity term starts the sum (no zero fill)
         out = _mm(x, w_low[centre], low).to(x.dtype)
     else:
@@ -147,6 +149,93 @@ def _apply_pairs(x: torch.Tensor, w: torch.Tensor, src: np.ndarray, dst: np.ndar
         following = offsets[i + 1:i + 2]
         mover.move((y_buf, dst, a, b, out), [(x, src, int(ptr[j]), int(ptr[j + 1]), x_buf) for j in following])
     return out
+
+
+# Under CPU bf16 autocast the wide layers cast their input to bf16 once and move bf16 rows (half the bytes, no
+# per-offset casts). Each offset's GEMM runs over its row count rounded up to a multiple of `ROW_BUCKET`: oneDNN
+# builds (JIT-compiles) a bf16 GEMM per distinct shape, and every training batch brings new row counts, which cost
+# 4-6x the GEMM itself when each is new; with buckets the shapes repeat and stay in oneDNN's primitive cache. The
+# padded rows are never scattered (forward, grad_x: each output row is its own input row's product) and are zeros
+# in the weight gradient's sum.
+BF16_ROWS = True
+ROW_BUCKET = 256
+
+
+def _int16(t: torch.Tensor) -> np.ndarray:
+    """A bf16 tensor's storage as int16 (numba has no bf16: its kernels move the bit patterns)."""
+    return t.view(torch.int16).numpy()
+
+
+def _bucket(n: int) -> int:
+    return -(-n // ROW_BUCKET) * ROW_BUCKET
+
+
+def _apply_pairs_bf16_rows(x: torch.Tensor, w_low: torch.Tensor, src: np.ndarray, dst: np.ndarray, ptr: np.ndarray,
+                           centre: Optional[int], num_out: int) -> torch.Tensor:
+    """`_apply_pairs`' wide-layer loop with bf16 rows: x (N, Ci) float32 is cast once, each offset's rows are gathered
+    in bf16, multiplied in bf16 (over a bucketed row count) and widened to float32 as they are scatter-added (in
+    pair order)."""
+    from . import _cpu_kernels as kernels
+    x16 = x.to(torch.bfloat16)
+    out = (torch.mm(x16, w_low[centre]).to(x.dtype) if centre is not None
+           else _zeros((num_out, w_low.shape[2]), x.dtype))
+    counts = np.diff(ptr)
+    if counts.max(initial=0) == 0:
+        return out
+    rows = _bucket(int(counts.max()))
+    x_buf = x16.new_zeros(rows, w_low.shape[1])  # zeros: the padded rows hold finite values
+    y_buf = x16.new_empty(rows, w_low.shape[2])
+    x16_np, x_buf_np, y_buf_np, out_np = _int16(x16), _int16(x_buf), _int16(y_buf), out.numpy()
+    for k in np.flatnonzero(counts):
+        a, b = int(ptr[k]), int(ptr[k + 1])
+        n = _bucket(b - a)
+        kernels.gather_rows(x16_np, src, a, b, x_buf_np)
+        torch.mm(x_buf[:n], w_low[k], out=y_buf[:n])
+        kernels.scatter_add_bf16_rows(y_buf_np, dst, a, b, out_np)
+    return out
+
+
+def _grads_bf16_rows(x: torch.Tensor, g: torch.Tensor, w_low: torch.Tensor, src: np.ndarray, dst: np.ndarray,
+                     ptr: np.ndarray, centre: Optional[int], want_x: bool,
+                     want_w: bool) -> Tuple[Optional[torch.Tensor], Optional[torch.Tensor]]:
+    """`_grads_gemm` with bf16 rows (see `_apply_pairs_bf16_rows`): g and x cast once, rows moved in bf16, grad_x
+    summed in float32, each gw[k] the bf16 GEMM's result widened (the padded rows of g zeroed first)."""
+    from . import _cpu_kernels as kernels
+    num_k, c_in, c_out = w_low.shape
+    g16 = g.to(torch.bfloat16)
+    x16 = x.to(torch.bfloat16) if want_w else None
+    counts = np.diff(ptr)
+    grad_x = gw = None
+    if want_x:
+        grad_x = (torch.mm(g16, w_low[centre].t()).to(x.dtype) if centre is not None
+                  else _zeros(tuple(x.shape), x.dtype))
+    if want_w:
+        gw = x.new_empty((num_k, c_in, c_out))
+        for k in np.flatnonzero(counts == 0):
+            if k == centre:
+                gw[k].copy_(torch.mm(x16.t(), g16))
+            else:
+                gw[k].zero_()
+    if counts.max(initial=0) == 0:
+        return grad_x, gw
+    rows = _bucket(int(counts.max()))
+    g_buf, y_buf = g16.new_zeros(rows, c_out), g16.new_empty(rows, c_in)
+    g16_np, g_buf_np, y_buf_np = _int16(g16), _int16(g_buf), _int16(y_buf)
+    if want_w:
+        x_buf = x16.new_zeros(rows, c_in)
+        x16_np, x_buf_np = _int16(x16), _int16(x_buf)
+    for k in np.flatnonzero(counts):
+        a, b = int(ptr[k]), int(ptr[k + 1])
+        n = _bucket(b - a)
+        kernels.gather_rows(g16_np, dst, a, b, g_buf_np)
+        if want_w:
+            kernels.gather_rows(x16_np, src, a, b, x_buf_np)
+            g_buf[b - a:n].zero_()  # the padded rows add nothing to x^T g
+            gw[k].copy_(torch.mm(x_buf[:n].t(), g_buf[:n]))
+        if want_x:
+            torch.mm(g_buf[:n], w_low[k].t(), out=y_buf[:n])
+            kernels.scatter_add_bf16_rows(y_buf_np, src, a, b, grad_x.numpy())
+    return grad_x, gw
 
 
 def _grads_fused(x: torch.Tensor, g: torch.Tensor, w: torch.Tensor, src: np.ndarray, dst: np.ndarray,
@@ -178,6 +267,8 @@ def _grads_gemm(x: torch.Tensor, g: torch.Tensor, w: torch.Tensor, src: np.ndarr
     each gw[k] written once. GEMMs in `low` when given, as in `_apply_pairs`."""
     num_k, c_in, c_out = w.shape
     w_low = w.to(low) if low is not None else w
+    if low is not None and BF16_ROWS:
+        return _grads_bf16_rows(x, g, w_low, src, dst, ptr, centre, want_x, want_w)
     counts = np.diff(ptr)
     grad_x = gw = None
     if want_x:
