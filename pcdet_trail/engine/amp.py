@@ -15,6 +15,7 @@ autocast as a whole (today's CUDA behaviour).
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import logging
 from typing import Any, Iterator, List, NamedTuple, Optional, Sequence
 
@@ -25,6 +26,8 @@ from pcdet_trail.utils import cpu_features
 
 LOW_PRECISION_MODULES = ("backbone_3d", "backbone_2d")
 _LOGGED: set = set()
+# the device type whose autocast regions are open (inside `autocast_regions`, between and inside the regions)
+_REGIONS_DEVICE: contextvars.ContextVar = contextvars.ContextVar("pcdet_trail_amp_regions", default=None)
 
 
 class AmpPolicy(NamedTuple):
@@ -122,6 +125,7 @@ def autocast_regions(model: Optional[nn.Module], device_type: str, dtype: torch.
         return to_float32(output)
 
     handles = [h for m in modules for h in (m.register_forward_pre_hook(enter), m.register_forward_hook(leave))]
+    token = _REGIONS_DEVICE.set(device_type)
     try:
         yield
     finally:
@@ -129,6 +133,14 @@ def autocast_regions(model: Optional[nn.Module], device_type: str, dtype: torch.
             handle.remove()
         while open_contexts:  # a forward that raised inside a region
             open_contexts.pop().__exit__(None, None, None)
+        _REGIONS_DEVICE.reset(token)
+
+
+def low_precision_active(device_type: str) -> bool:
+    """True inside a forward of `device_type` that runs in low precision: torch's autocast is on, or
+    `autocast_regions` is open (also between its regions, e.g. in map_to_bev, which runs in float32 but can lay
+    out its output for the low-precision module that follows)."""
+    return torch.is_autocast_enabled(device_type) or _REGIONS_DEVICE.get() == device_type
 
 
 class AmpContext:

@@ -43,15 +43,18 @@ def bev_bilinear_sample(features: torch.Tensor, xyz: torch.Tensor, point_cloud_r
     v = (xyz[..., 1] - float(point_cloud_range[1])) / float(voxel_size[1]) / stride
     u0, u1, fu = _corners(u, width)
     v0, v1, fv = _corners(v, height)
-    rows = features.permute(0, 2, 3, 1).reshape(-1, channels)  # (B*H*W, C), one copy
+    rows = features.permute(0, 2, 3, 1).reshape(-1, channels)  # (B*H*W, C): a view if channels_last, else a copy
     base = torch.arange(batch, device=features.device)[:, None] * (height * width)  # (B, 1)
     fu, fv = fu[..., None].to(features.dtype), fv[..., None].to(features.dtype)  # (B, Q, 1)
-    out = None
-    for vi, ui, weight in ((v0, u0, (1 - fu) * (1 - fv)), (v0, u1, fu * (1 - fv)),
-                           (v1, u0, (1 - fu) * fv), (v1, u1, fu * fv)):
-        corner = rows.index_select(0, (base + vi * width + ui).reshape(-1)).reshape(batch, -1, channels)
-        out = corner * weight if out is None else out.addcmul_(corner, weight)
-    return out
+    cells = torch.stack([base + v0 * width + u0, base + v0 * width + u1,
+                         base + v1 * width + u0, base + v1 * width + u1])  # (4, B, Q)
+    # one gather of all four corners: its backward zero-fills and scatters into the map's rows once, not 4 times
+    # (unbind, not indexing: its backward stacks the four gradients instead of zero-filling (4, B, Q, C) four times)
+    c00, c01, c10, c11 = rows.index_select(0, cells.reshape(-1)).reshape(4, batch, -1, channels).unbind(0)
+    out = c00 * ((1 - fu) * (1 - fv))  # (B, Q, C)
+    out.addcmul_(c01, fu * (1 - fv))
+    out.addcmul_(c10, (1 - fu) * fv)
+    return out.addcmul_(c11, fu * fv)
 
 
 def point_feature_interpolate(point_coords: torch.Tensor, point_features: torch.Tensor, xyz: torch.Tensor,

@@ -87,3 +87,22 @@ def test_a_hooked_head_conv_runs_as_itself():
     head.conv_box.register_forward_hook(lambda m, a, o: seen.append(o.shape))
     maps = head.predict_maps(torch.randn(1, 16, 4, 4))
     assert seen == [(1, 14, 4, 4)] and maps[1].shape == (1, 4, 4, 14)
+
+
+def test_a_channels_last_map_takes_the_gemm_and_gives_the_convs_results():
+    torch.manual_seed(0)
+    head = _head()
+    for conv in head._head_convs():
+        nn.init.normal_(conv.weight, std=0.1)
+    x = torch.randn(2, 16, 10, 12).contiguous(memory_format=torch.channels_last).requires_grad_(True)
+    assert not x.is_contiguous()
+    gemm = head.predict_maps(x)
+    separate = [c(x.contiguous()).permute(0, 2, 3, 1).contiguous() for c in head._head_convs()]
+    assert [m.shape for m in gemm] == [(2, 10, 12, 2), (2, 10, 12, 14), (2, 10, 12, 4)]
+    assert all(m.is_contiguous() for m in gemm)
+    weights = [torch.randn_like(m) for m in gemm]
+    params = [x] + [p for c in head._head_convs() for p in (c.weight, c.bias)]
+    g_gemm = torch.autograd.grad(sum((m * w).sum() for m, w in zip(gemm, weights)), params)
+    g_sep = torch.autograd.grad(sum((m * w).sum() for m, w in zip(separate, weights)), params)
+    assert all(_close(a, b) for a, b in zip(gemm, separate))
+    assert all(_close(a, b) for a, b in zip(g_gemm, g_sep))

@@ -140,8 +140,8 @@ class BaseBEVBackbone(nn.Module):
             data_dict with spatial_features_2d (B, num_bev_features, H', W'); SECOND: (B, 512, H, W)
         """
         x = data_dict['spatial_features']
-        if self.use_channels_last(x):
-            x = x.contiguous(memory_format=torch.channels_last)  # the one layout change; a no-op if already
+        # the one layout change, a no-op when map_to_bev already gave this layout (HeightCompression does)
+        x = x.contiguous(memory_format=torch.channels_last if self.use_channels_last(x) else torch.contiguous_format)
         ups = []
         for i, block in enumerate(self.blocks):
             x = run_block(block, x)  # (B, NUM_FILTERS[i], H / stride_i, W / stride_i)

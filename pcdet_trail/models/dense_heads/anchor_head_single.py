@@ -3,7 +3,8 @@
 The three convs keep OpenPCDet's modules and state_dict keys, but run as one conv over their concatenated
 weights: the BEV map is read once, and the backward forms one input gradient instead of three summed ones
 (measured: 60 -> 37 ms per step fwd + bwd on SECOND's (2, 256, 100, 88) map at one thread). Each output
-channel is the same dot product, so results equal the separate convs' to float32 rounding.
+channel is the same dot product, so results equal the separate convs' to float32 rounding. A channels_last map
+(the BEV backbone's layout under CPU bf16) is read as the (B*H*W, C) matrix it is in memory: one GEMM.
 """
 from __future__ import annotations
 
@@ -48,10 +49,18 @@ class AnchorHeadSingle(AnchorHeadTemplate):
         convs = self._head_convs()
         if any('forward' in vars(c) or c._forward_hooks or c._forward_pre_hooks for c in convs):
             return [c(spatial_features_2d).permute(0, 2, 3, 1).contiguous() for c in convs]  # as they are
-        weight = torch.cat([c.weight for c in convs])  # (sum c_out, C, 1, 1)
-        bias = torch.cat([c.bias for c in convs])
-        fused = F.conv2d(spatial_features_2d, weight.to(spatial_features_2d.dtype), bias.to(spatial_features_2d.dtype))
-        return [m.permute(0, 2, 3, 1).contiguous() for m in fused.split([c.out_channels for c in convs], dim=1)]
+        x = spatial_features_2d  # (B, C, H, W)
+        weight = torch.cat([c.weight for c in convs]).to(x.dtype)  # (sum c_out, C, 1, 1)
+        bias = torch.cat([c.bias for c in convs]).to(x.dtype)
+        widths = [c.out_channels for c in convs]
+        if x.dim() == 4 and not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last):
+            # a channels_last map (the BEV backbone's under CPU bf16) is a (B*H*W, C) matrix as it lies: one
+            # GEMM, where ATen's 1x1 conv would take its slow path and zero-fill the input gradient
+            b, c, h, w = x.shape
+            rows = torch.addmm(bias, x.permute(0, 2, 3, 1).reshape(-1, c), weight.view(-1, c).t())  # (B*H*W, O)
+            return [m.contiguous() for m in rows.view(b, h, w, -1).split(widths, dim=3)]
+        fused = F.conv2d(x, weight, bias)
+        return [m.permute(0, 2, 3, 1).contiguous() for m in fused.split(widths, dim=1)]
 
     def forward(self, data_dict: dict) -> dict:
         """Reads `spatial_features_2d` (B, C, H, W); in training assigns targets from `gt_boxes`; in eval

@@ -1,7 +1,7 @@
 """`SparseConvTensor`: active sites of a voxel grid and their features (spconv.pytorch.core's class)."""
 from __future__ import annotations
 
-from typing import Dict, List, Optional, Sequence
+from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
@@ -27,6 +27,35 @@ def _check_inputs(features: torch.Tensor, indices: torch.Tensor, spatial_shape: 
         raise ValueError(f"SparseConvTensor: features are on {features.device} but indices on {indices.device}")
     if int(batch_size) <= 0:
         raise ValueError(f"SparseConvTensor: batch_size must be > 0, got {batch_size}")
+
+
+class _ScatterRows(torch.autograd.Function):
+    """out (zeros) with out's sites[b, z, y, x, :] = features; the backward gathers the same sites of the output
+    gradient. Written as a Function because autograd's own in-place scatter into a view copies the whole map
+    (CopySlices) in the backward."""
+
+    @staticmethod
+    def forward(ctx, features: torch.Tensor, coords: torch.Tensor, out: torch.Tensor,
+                sites_of: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
+        sites_of(out)[coords.unbind(1)] = features
+        ctx.save_for_backward(coords)
+        ctx.sites_of = sites_of
+        ctx.mark_non_differentiable(coords)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out: torch.Tensor):
+        (coords,) = ctx.saved_tensors
+        return ctx.sites_of(grad_out)[coords.unbind(1)], None, None, None
+
+
+def scatter_rows(features: torch.Tensor, indices: torch.Tensor, out: torch.Tensor,
+                 sites_of: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
+    """`out`, a zero tensor in the dense layout the caller wants, with the rows of `features` (N, C) written at
+    `indices` (N, 1 + ndim) of `sites_of(out)`, its (B, *spatial, C) view: no permuted copy of the map follows,
+    forward or backward. `sites_of` maps any tensor shaped like `out` (the gradient too) to that view."""
+    coords = indices.to(features.device).long()  # (N, 1 + ndim)
+    return _ScatterRows.apply(features, coords, out, sites_of)
 
 
 class SparseConvTensor:
@@ -85,13 +114,12 @@ class SparseConvTensor:
     def dense(self, channels_first: bool = True) -> torch.Tensor:
         """Scatter into a dense (B, C, D, H, W) tensor ((B, D, H, W, C) if not channels_first)."""
         channels = self._features.shape[1]
-        out = self._features.new_zeros([self.batch_size] + self.spatial_shape + [channels])
-        coords = self.indices.to(self._features.device).long()  # (N, 1 + ndim)
-        out = out.index_put((*coords.unbind(1),), self._features)
-        if not channels_first:
-            return out
         ndim = len(self.spatial_shape)
-        return out.permute(0, ndim + 1, *range(1, ndim + 1)).contiguous()
+        if not channels_first:
+            out = self._features.new_zeros([self.batch_size] + self.spatial_shape + [channels])
+            return scatter_rows(self._features, self.indices, out, lambda t: t)
+        out = self._features.new_zeros([self.batch_size, channels] + self.spatial_shape)
+        return scatter_rows(self._features, self.indices, out, lambda t: t.permute(0, *range(2, ndim + 2), 1))
 
     @classmethod
     def from_dense(cls, x: torch.Tensor) -> "SparseConvTensor":
