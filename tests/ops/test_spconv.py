@@ -530,3 +530,36 @@ def test_cuda_equals_cpu():
     torch.testing.assert_close(y_gpu.features.cpu(), y_cpu.features, atol=1e-5, rtol=1e-5)
     mid = y_gpu.indice_dict["d"]
     assert torch.equal(mid.out_indices.cpu(), y_cpu.indice_dict["d"].out_indices)
+
+
+def test_onednn_float32_gemms_equal_torch_mm(monkeypatch):
+    """The wide layers' float32 GEMMs through oneDNN's linear (bucketed row counts, padded rows never scattered)
+    give torch.mm's bits: forward, grad_x and grad_w, over SubM, strided and inverse convs."""
+    if functional._LINEAR is None:
+        pytest.skip("this torch build has no torch.ops.mkldnn._linear_pointwise: torch.mm runs instead")
+    x = random_tensor(2500, 48, shape=[12, 44, 40], seed=5)
+    net = spconv.SparseSequential(spconv.SubMConv3d(48, 48, 3, indice_key="s"),
+                                  spconv.SparseConv3d(48, 40, 3, 2, 1, indice_key="d"),
+                                  spconv.SparseInverseConv3d(40, 24, 3, indice_key="d"))
+    weights = torch.randn(1, 24)
+
+    def run():
+        features = x.features.clone().requires_grad_()
+        net.zero_grad()
+        out = net(x.replace_feature(features))
+        (out.features * weights).sum().backward()
+        return [out.features.detach(), features.grad] + [p.grad.clone() for p in net.parameters()]
+
+    calls = []
+    real = functional._rows_times
+    monkeypatch.setattr(functional, "_rows_times", lambda a, w: calls.append(a.shape[0]) or real(a, w))
+    monkeypatch.setattr(functional, "ONEDNN_FP32", True)
+    ours = run()
+    # every offset's GEMM over a bucketed row count; only the SubM identity (all 2500 sites) is not bucketed
+    assert calls and all(n % functional.ROW_BUCKET == 0 or n == 2500 for n in calls)
+    monkeypatch.setattr(functional, "ONEDNN_FP32", False)
+    calls.clear()
+    theirs = run()
+    assert not calls
+    for a, b in zip(ours, theirs):
+        assert torch.equal(a, b)

@@ -75,6 +75,37 @@ def _mm_into(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor, low: Optional[
         out.copy_(_mm(a, b, low))
 
 
+# float32 GEMMs of the wide layers through oneDNN's linear (the primitive torch's own mkldnn fusions use) rather
+# than torch.mm's BLAS: for these tall, skinny products ((rows, 64) @ (64, 64)) it measured 2-4x faster on an AMD
+# EPYC at one thread, with the same values (each output is the same K-ordered dot product; the tests check it
+# against torch.mm). Row counts are bucketed as in bf16 (`ROW_BUCKET`), so oneDNN's primitive cache hits.
+ONEDNN_FP32 = True
+
+
+def _onednn_linear():
+    """torch.ops.mkldnn._linear_pointwise, or None where this torch lacks it (then torch.mm runs)."""
+    try:
+        op = torch.ops.mkldnn._linear_pointwise
+        probe = torch.ones(2, 3)
+        if not torch.equal(op(probe, torch.ones(4, 3), None, "none", [], ""), torch.full((2, 4), 3.0)):
+            return None
+        return op
+    except (AttributeError, RuntimeError):
+        return None
+
+
+_LINEAR = _onednn_linear()
+
+
+def _use_onednn(x: torch.Tensor, low: Optional[torch.dtype]) -> bool:
+    return ONEDNN_FP32 and _LINEAR is not None and low is None and x.dtype == torch.float32
+
+
+def _rows_times(a: torch.Tensor, w_t: torch.Tensor) -> torch.Tensor:
+    """a (n, Ci) @ w_t.T, w_t (Co, Ci) contiguous: oneDNN's linear (float32)."""
+    return _LINEAR(a, w_t, None, "none", [], "")
+
+
 Gather = Tuple[torch.Tensor, np.ndarray, int, int, torch.Tensor]  # buf[:b - a] = x[rows[a:b]]: (x, rows, a, b, buf)
 
 
@@ -131,6 +162,8 @@ def _apply_pairs(x: torch.Tensor, w: torch.Tensor, src: np.ndarray, dst: np.ndar
     w_low = w.to(low) if low is not None else w
     if low is not None and BF16_ROWS:
         return _apply_pairs_bf16_rows(x, w_low, src, dst, ptr, centre, num_out)
+    if _use_onednn(x, low):
+        return _apply_pairs_onednn(x, w, src, dst, ptr, centre, num_out)
     if centre is not None:  # SubM: the identity term starts the sum (no zero fill)
         out = _mm(x, w_low[centre], low).to(x.dtype)
     else:
@@ -148,6 +181,27 @@ def _apply_pairs(x: torch.Tensor, w: torch.Tensor, src: np.ndarray, dst: np.ndar
         _mm_into(x_buf[: b - a], w_low[k], y_buf[: b - a], low)
         following = offsets[i + 1:i + 2]
         mover.move((y_buf, dst, a, b, out), [(x, src, int(ptr[j]), int(ptr[j + 1]), x_buf) for j in following])
+    return out
+
+
+def _apply_pairs_onednn(x: torch.Tensor, w: torch.Tensor, src: np.ndarray, dst: np.ndarray, ptr: np.ndarray,
+                        centre: Optional[int], num_out: int) -> torch.Tensor:
+    """`_apply_pairs`' wide-layer loop (float32) with oneDNN GEMMs over bucketed row counts; the rows past an
+    offset's count hold earlier offsets' (finite) rows and are never scattered."""
+    w_t = w.transpose(1, 2).contiguous()  # (K, Co, Ci), a few KB
+    out = _rows_times(x, w_t[centre]) if centre is not None else _zeros((num_out, w.shape[2]), x.dtype)
+    counts = np.diff(ptr)
+    if counts.max(initial=0) == 0:
+        return out
+    offsets = [int(k) for k in np.flatnonzero(counts)]
+    x_buf = x.new_zeros(_bucket(int(counts.max())), w.shape[1])
+    mover = _RowMover(x.dtype)
+    mover.move(gathers=[(x, src, int(ptr[offsets[0]]), int(ptr[offsets[0] + 1]), x_buf)])
+    for i, k in enumerate(offsets):
+        a, b = int(ptr[k]), int(ptr[k + 1])
+        y = _rows_times(x_buf[: _bucket(b - a)], w_t[k])  # (bucket, Co)
+        following = offsets[i + 1:i + 2]
+        mover.move((y, dst, a, b, out), [(x, src, int(ptr[j]), int(ptr[j + 1]), x_buf) for j in following])
     return out
 
 
@@ -271,9 +325,12 @@ def _grads_gemm(x: torch.Tensor, g: torch.Tensor, w: torch.Tensor, src: np.ndarr
         return _grads_bf16_rows(x, g, w_low, src, dst, ptr, centre, want_x, want_w)
     counts = np.diff(ptr)
     grad_x = gw = None
+    dnn = _use_onednn(g, low)  # grad_x's GEMMs g_k @ w[k]^T through oneDNN (w[k] itself is its (Ci, Co) weight)
     if want_x:
-        grad_x = (_mm(g, w_low[centre].t(), low).to(x.dtype) if centre is not None
-                  else _zeros(tuple(x.shape), x.dtype))
+        if centre is None:
+            grad_x = _zeros(tuple(x.shape), x.dtype)
+        else:
+            grad_x = _rows_times(g, w[centre]) if dnn else _mm(g, w_low[centre].t(), low).to(x.dtype)
     if want_w:
         gw = x.new_empty((num_k, c_in, c_out))
         for k in np.flatnonzero(counts == 0):
@@ -284,8 +341,8 @@ def _grads_gemm(x: torch.Tensor, g: torch.Tensor, w: torch.Tensor, src: np.ndarr
     if counts.max(initial=0) == 0:
         return grad_x, gw
     offsets = [int(k) for k in np.flatnonzero(counts)]
-    rows = int(counts.max())
-    x_buf, g_buf, y_buf = x.new_empty(rows, c_in), g.new_empty(rows, c_out), x.new_empty(rows, c_in)
+    rows = _bucket(int(counts.max())) if dnn else int(counts.max())
+    x_buf, g_buf, y_buf = x.new_empty(rows, c_in), g.new_zeros(rows, c_out), x.new_empty(rows, c_in)
 
     def gathers(k: int) -> List[Gather]:
         a, b = int(ptr[k]), int(ptr[k + 1])
@@ -298,10 +355,13 @@ def _grads_gemm(x: torch.Tensor, g: torch.Tensor, w: torch.Tensor, src: np.ndarr
         g_k = g_buf[: b - a]
         if want_w:
             _mm_into(x_buf[: b - a].t(), g_k, gw[k], low)
-        if want_x:
+        y = y_buf
+        if want_x and dnn:
+            y = _rows_times(g_buf[: _bucket(b - a)], w[k])  # (bucket, Ci); rows past b - a never scattered
+        elif want_x:
             _mm_into(g_k, w_low[k].t(), y_buf[: b - a], low)
         following = [row for j in offsets[i + 1:i + 2] for row in gathers(j)]
-        mover.move((y_buf, src, a, b, grad_x) if want_x else None, following)
+        mover.move((y, src, a, b, grad_x) if want_x else None, following)
     return grad_x, gw
 
 
