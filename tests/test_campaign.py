@@ -529,6 +529,11 @@ def test_endpoint_table_adds_the_chaos_control_where_it_ran(tmp_path):
     row = next(line for line in text.splitlines() if line.startswith("| Car 3D AP @0.7 |"))
     assert "| +3.0 -4.0 | 3.54 | +2.0 | 2.00 | +12.0 | 12.00 | +3.39 |" in row
     assert "| Chaos control: scratch's own backbone nudged by 1e-6 |" in text  # its row in the init table
+    # the power section's chaos line: +2.0 (seed 1; final_pbn = the ema value here) against the negative
+    # control's rms sqrt((3^2 + 4^2) / 2) = 3.54
+    assert ("- chaos control at 20%, last-epoch weights, precise BN: scratch's own backbone nudged by 1e-6 (relative) "
+            "moves a run by +2.00 mAP (n=1; root mean square 2.00, against 3.54 for the re-seeded random backbone "
+            "(n=2)): a perturbation at float32 rounding spreads the runs as far as a new random draw.") in text
 
 
 def test_welch_matches_scipy_and_the_pool_column_stays_on_one_machine(tmp_path):

@@ -237,6 +237,9 @@ def power_lines(records: Sequence[Dict], protocol: str) -> List[str]:
                      f"paired variance; the rest ({math.sqrt(max(0.0, p['std'] ** 2 - boot ** 2)):.2f} std) is training's.")
         out.append(line)
     readout = readout_of(protocol)
+    chaos = chaos_line(records, readout)
+    if chaos:
+        out.append(chaos)
     pool = pool_design_line(records, readout)
     if pool:
         out.append(pool)
@@ -248,6 +251,25 @@ def power_lines(records: Sequence[Dict], protocol: str) -> List[str]:
                        f"re-seeded random init (n={p['n']}; differences "
                        f"{', '.join(f'{d:+.2f}' for d in p['diffs'])}).")
     return out
+
+
+def chaos_line(records: Sequence[Dict], weights: str, ratio: float = 0.2) -> Optional[str]:
+    """The chaos control beside the negative control: scratch against its own backbone nudged by 1e-6 (paired by
+    seed). If a nudge that small spreads the runs as far as a new random backbone does, the spread is training's
+    amplification of any difference, and no seed can be held fixed to cancel it."""
+    jit = paired_runs(select(records, "scratch_jitter", ratio), select(records, "scratch", ratio), weights)
+    if jit is None or not jit["n"]:
+        return None
+    rms = math.sqrt(sum(d * d for d in jit["diffs"]) / len(jit["diffs"]))
+    neg = equal_init_pairs(records, weights, ratio)
+    neg_rms = (math.sqrt(sum(d * d for d in neg["diffs"]) / len(neg["diffs"]))
+               if neg is not None and neg["n"] else None)
+    versus = (f", against {neg_rms:.2f} for the re-seeded random backbone (n={neg['n']})" if neg_rms is not None
+              else "")
+    return (f"- chaos control at {ratio:.0%}, {WEIGHT_LABELS[weights]}: scratch's own backbone nudged by 1e-6 "
+            f"(relative) moves a run by {', '.join(f'{d:+.2f}' for d in jit['diffs'])} mAP (n={jit['n']}; root "
+            f"mean square {rms:.2f}{versus}): a perturbation at float32 rounding spreads the runs "
+            f"{'as far as' if neg_rms is None or rms >= 0.5 * neg_rms else 'less than'} a new random draw.")
 
 
 def pool_design_line(records: Sequence[Dict], weights: str, ratio: float = 0.2, pool: int = 20,
