@@ -2,6 +2,7 @@
 one padded conv, and AnchorHeadSingle runs its three 1x1 convs as one. Both give the unchanged modules' results
 (to float32 rounding) and keep the state_dict keys; benchmarks/compare_openpcdet*.py check them against
 OpenPCDet's own modules."""
+import pytest
 import torch
 import torch.nn as nn
 from easydict import EasyDict
@@ -63,22 +64,32 @@ def _head() -> AnchorHeadSingle:
                             point_cloud_range=[0, -16, -3, 32, 16, 1], predict_boxes_when_training=False)
 
 
-def test_fused_head_convs_equal_the_three_convs_and_keep_keys():
+def _check_against_the_three_convs(head: AnchorHeadSingle, x: torch.Tensor, shapes) -> None:
+    """head.predict_maps(x) against the three convs run one by one (on a contiguous copy): maps and gradients."""
+    ours = head.predict_maps(x)
+    separate = [c(x.contiguous()).permute(0, 2, 3, 1).contiguous() for c in head._head_convs()]
+    assert [m.shape for m in ours] == shapes and all(m.is_contiguous() for m in ours)
+    weights = [torch.randn_like(m) for m in ours]
+    params = [x] + [p for c in head._head_convs() for p in (c.weight, c.bias)]
+    g_ours = torch.autograd.grad(sum((m * w).sum() for m, w in zip(ours, weights)), params)
+    g_sep = torch.autograd.grad(sum((m * w).sum() for m, w in zip(separate, weights)), params)
+    assert all(_close(a, b) for a, b in zip(ours, separate))
+    assert all(_close(a, b) for a, b in zip(g_ours, g_sep))
+
+
+def _head_with_weights() -> AnchorHeadSingle:
     torch.manual_seed(0)
     head = _head()
-    assert {k.split(".")[0] for k in head.state_dict()} >= {"conv_cls", "conv_box", "conv_dir_cls"}
     for conv in head._head_convs():
         nn.init.normal_(conv.weight, std=0.1)
+    return head
+
+
+def test_fused_head_convs_equal_the_three_convs_and_keep_keys():
+    head = _head_with_weights()
+    assert {k.split(".")[0] for k in head.state_dict()} >= {"conv_cls", "conv_box", "conv_dir_cls"}
     x = torch.randn(2, 16, 10, 10, requires_grad=True)
-    fused = head.predict_maps(x)
-    separate = [c(x).permute(0, 2, 3, 1).contiguous() for c in head._head_convs()]
-    assert [m.shape for m in fused] == [(2, 10, 10, 2), (2, 10, 10, 14), (2, 10, 10, 4)]
-    weights = [torch.randn_like(m) for m in fused]
-    params = [x] + [p for c in head._head_convs() for p in (c.weight, c.bias)]
-    g_fused = torch.autograd.grad(sum((m * w).sum() for m, w in zip(fused, weights)), params)
-    g_sep = torch.autograd.grad(sum((m * w).sum() for m, w in zip(separate, weights)), params)
-    assert all(_close(a, b) for a, b in zip(fused, separate))
-    assert all(_close(a, b) for a, b in zip(g_fused, g_sep))
+    _check_against_the_three_convs(head, x, [(2, 10, 10, 2), (2, 10, 10, 14), (2, 10, 10, 4)])
 
 
 def test_a_hooked_head_conv_runs_as_itself():
@@ -89,20 +100,13 @@ def test_a_hooked_head_conv_runs_as_itself():
     assert seen == [(1, 14, 4, 4)] and maps[1].shape == (1, 4, 4, 14)
 
 
-def test_a_channels_last_map_takes_the_gemm_and_gives_the_convs_results():
-    torch.manual_seed(0)
-    head = _head()
-    for conv in head._head_convs():
-        nn.init.normal_(conv.weight, std=0.1)
+def test_a_channels_last_map_takes_the_gemm_and_gives_the_convs_results(monkeypatch):
+    head = _head_with_weights()
     x = torch.randn(2, 16, 10, 12).contiguous(memory_format=torch.channels_last).requires_grad_(True)
     assert not x.is_contiguous()
-    gemm = head.predict_maps(x)
-    separate = [c(x.contiguous()).permute(0, 2, 3, 1).contiguous() for c in head._head_convs()]
-    assert [m.shape for m in gemm] == [(2, 10, 12, 2), (2, 10, 12, 14), (2, 10, 12, 4)]
-    assert all(m.is_contiguous() for m in gemm)
-    weights = [torch.randn_like(m) for m in gemm]
-    params = [x] + [p for c in head._head_convs() for p in (c.weight, c.bias)]
-    g_gemm = torch.autograd.grad(sum((m * w).sum() for m, w in zip(gemm, weights)), params)
-    g_sep = torch.autograd.grad(sum((m * w).sum() for m, w in zip(separate, weights)), params)
-    assert all(_close(a, b) for a, b in zip(gemm, separate))
-    assert all(_close(a, b) for a, b in zip(g_gemm, g_sep))
+    import pcdet_trail.models.dense_heads.anchor_head_single as module
+
+    with monkeypatch.context() as patch:  # the GEMM path, not a conv
+        patch.setattr(module.F, "conv2d", lambda *a, **k: pytest.fail("a channels_last map ran a conv"))
+        head.predict_maps(x)
+    _check_against_the_three_convs(head, x, [(2, 10, 12, 2), (2, 10, 12, 14), (2, 10, 12, 4)])
