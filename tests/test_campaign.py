@@ -330,14 +330,19 @@ def test_precision_table_pairs_bf16_with_float32(tmp_path):
         {k: v for k, v in get_protocol("v2_s800").as_dict().items() if k not in ("name", "summary", "finetune_sets")}
     store = ResultStore(tmp_path)
     assert report.precision_table(store, "v2_s800") == []
-    for protocol, seed, v, wall in (("v2_s800", 0, 80.0, 900.0), ("v2_s800", 1, 78.0, 900.0),
-                                    ("v2_s800_bf16", 0, 79.0, 600.0), ("v2_s800_bf16", 1, 78.5, 600.0)):
-        spec = RunSpec(protocol, "scratch", 0.2, seed, seed)
+    for protocol, init, seed, v, wall in (("v2_s800", "scratch", 0, 80.0, 900.0), ("v2_s800", "scratch", 1, 78.0, 900.0),
+                                          ("v2_s800", "scratch", 2, 70.0, 5000.0),  # no bf16 partner: not timed
+                                          ("v2_s800", "scratch_jitter", 1, 81.0, 900.0),
+                                          ("v2_s800_bf16", "scratch", 0, 79.0, 600.0),
+                                          ("v2_s800_bf16", "scratch", 1, 78.5, 600.0)):
+        spec = RunSpec(protocol, init, 0.2, seed, seed)
         record = _record(spec, v, v)
         record["wall_s"] = wall
         store.write(spec, record)
     table = "\n".join(report.precision_table(store, "v2_s800"))
-    assert "| Scratch | -0.25 ± 0.75 SE" in table and "(n=2, above in 1)" in table and "| 1.50x |" in table
+    assert "| Scratch | -0.25 ± 0.75 SE" in table and "(n=2, above in 1)" in table
+    assert "| 0.79 | 1.50x |" in table  # rms of (-1, +0.5); wall time over the same two pairs
+    assert "a 1e-6 nudge of scratch's init moves a float32 run by 3.00 (rms, n=1)" in table
     assert "bf16 (`v2_s800_bf16`)" in report.build(store, "v2_s800")
 
 

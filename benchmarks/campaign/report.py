@@ -310,9 +310,14 @@ def schedule_table(store: ResultStore, protocol: str) -> List[str]:
             "| steps | mean mAP | std | runs |", "|---:|---:|---:|---|"] + rows + [""]
 
 
+def _rms(diffs: Sequence[float]) -> float:
+    return math.sqrt(sum(d * d for d in diffs) / len(diffs))
+
+
 def precision_table(store: ResultStore, protocol: str) -> List[str]:
     """Each init's runs of `protocol` in bf16 (its PRECISION_SIBLING) against float32, paired by seed on one
-    machine: is bf16 within the protocol's noise (issue 36 item 3)?"""
+    machine: is bf16 within the protocol's noise (issue 36 item 3)? bf16 is a rounding-size change of every
+    step, so its yardstick is the chaos control (a 1e-6 nudge of the init) beside the negative control."""
     sibling = PRECISION_SIBLING.get(protocol)
     if sibling is None or not (store.root / sibling).is_dir():
         return []
@@ -321,18 +326,25 @@ def precision_table(store: ResultStore, protocol: str) -> List[str]:
     rows = []
     for init in INITS:
         diff = paired_runs(select(bf16, init, 0.2), select(fp32, init, 0.2), readout)
-        if diff is not None:
-            wall = [r["wall_s"] for r in select(bf16, init, 0.2) if r.get("wall_s")]
-            ref = [r["wall_s"] for r in select(fp32, init, 0.2) if r.get("wall_s")]
-            speed = f"{stats.mean(ref) / stats.mean(wall):.2f}x" if wall and ref else "n/a"
-            rows.append(f"| {LABELS.get(init, init)} | {format_pair(diff)} | {speed} |")
+        if diff is None or not diff["n"]:
+            continue
+        same, _ = seed_pairs(select(bf16, init, 0.2), select(fp32, init, 0.2), readout)
+        walls = [(b["wall_s"], f["wall_s"]) for b, f in same.values() if b.get("wall_s") and f.get("wall_s")]
+        speed = f"{sum(f for _, f in walls) / sum(b for b, _ in walls):.2f}x" if walls else "n/a"
+        rows.append(f"| {LABELS.get(init, init)} | {format_pair(diff)} | {_rms(diff['diffs']):.2f} | {speed} |")
     if not rows:
         return []
+    scale = []
+    jit = paired_runs(select(fp32, "scratch_jitter", 0.2), select(fp32, "scratch", 0.2), readout)
+    if jit is not None and jit["n"]:
+        scale.append(f"a 1e-6 nudge of scratch's init moves a float32 run by {_rms(jit['diffs']):.2f} (rms, n={jit['n']})")
     equal = equal_init_pairs(fp32, readout)
-    noise = (f"; for scale, two float32 inits that must be equal differ by a paired std of {equal['std']:.2f}"
-             if equal and equal.get("std") is not None else "")
+    if equal is not None and equal["n"]:
+        scale.append(f"a re-seeded random init by {_rms(equal['diffs']):.2f} (rms, n={equal['n']})")
+    noise = f"; for scale, {' and '.join(scale)}" if scale else ""
     return [f"bf16 (`{sibling}`) − float32, paired by seed on one machine ({WEIGHT_LABELS[readout]}{noise}):", "",
-            "| init (20 %) | bf16 − float32 | wall-time speed-up of the whole run |", "|---|---|---:|"] + rows + [""]
+            "| init (20 %) | bf16 − float32 | rms | wall-time speed-up of the whole run (same pairs) |",
+            "|---|---|---:|---:|"] + rows + [""]
 
 
 def fit_table(records: Sequence[Dict], readout: str) -> List[str]:
