@@ -24,6 +24,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch.nn.modules.batchnorm import _BatchNorm
 
+from pcdet_trail.ops import onednn
+
 CHUNK_ELEMENTS = 1 << 20  # rows x widest layer per eval chunk and torch thread (4 MiB of float32)
 PROJECT_MIN_CHANNELS = 8  # project the first layer per point only for at least this many feature channels
 
@@ -103,7 +105,7 @@ def apply_layers(layers: nn.Sequential, rows: torch.Tensor, affines: Optional[Li
     in_place_ok = not torch.is_grad_enabled()
     for k, layer in enumerate(layers):
         if isinstance(layer, (nn.Conv1d, nn.Conv2d)):
-            rows, own = F.linear(rows, linear_weight(layer), layer.bias), True
+            rows, own = onednn.linear(rows, linear_weight(layer), layer.bias), True  # F.linear's values
         elif isinstance(layer, _BatchNorm):
             affine = affines[k] if affines is not None else None
             rows, own = batch_norm_rows(layer, rows, in_place=own and in_place_ok, affine=affine), True
@@ -150,7 +152,7 @@ def projected_table(features: torch.Tensor, conv: nn.Module, xyz_channels: int) 
     if weight.shape[1] != xyz_channels + features.shape[1]:
         raise ValueError(f"shared MLP: the first conv takes {weight.shape[1]} channels, the grouping gives "
                          f"{xyz_channels} + {features.shape[1]}")
-    table = F.linear(features, weight[:, xyz_channels:], conv.bias)  # bf16 under CPU autocast
+    table = onednn.linear(features, weight[:, xyz_channels:], conv.bias)  # bf16 under CPU autocast
     return table, weight[:, :xyz_channels].to(table.dtype)
 
 

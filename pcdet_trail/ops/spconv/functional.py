@@ -24,7 +24,7 @@ from typing import List, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from .. import _numba
+from .. import _numba, onednn
 from .rulebook import IndiceData
 
 
@@ -75,35 +75,19 @@ def _mm_into(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor, low: Optional[
         out.copy_(_mm(a, b, low))
 
 
-# float32 GEMMs of the wide layers through oneDNN's linear (the primitive torch's own mkldnn fusions use) rather
-# than torch.mm's BLAS: for these tall, skinny products ((rows, 64) @ (64, 64)) it measured 2-4x faster on an AMD
-# EPYC at one thread, with the same values (each output is the same K-ordered dot product; the tests check it
-# against torch.mm). Row counts are bucketed as in bf16 (`ROW_BUCKET`), so oneDNN's primitive cache hits.
+# float32 GEMMs of the wide layers through oneDNN's linear (`ops.onednn`: 2-4x faster than torch.mm's MKL for
+# these (rows, 64) @ (64, 64) products on an AMD EPYC, same bits). Row counts are bucketed as in bf16 (`ROW_BUCKET`),
+# so oneDNN's primitive cache hits.
 ONEDNN_FP32 = True
-
-
-def _onednn_linear():
-    """torch.ops.mkldnn._linear_pointwise, or None where this torch lacks it (then torch.mm runs)."""
-    try:
-        op = torch.ops.mkldnn._linear_pointwise
-        probe = torch.ones(2, 3)
-        if not torch.equal(op(probe, torch.ones(4, 3), None, "none", [], ""), torch.full((2, 4), 3.0)):
-            return None
-        return op
-    except (AttributeError, RuntimeError):
-        return None
-
-
-_LINEAR = _onednn_linear()
+_LINEAR = onednn.LINEAR
 
 
 def _use_onednn(x: torch.Tensor, low: Optional[torch.dtype]) -> bool:
-    return ONEDNN_FP32 and _LINEAR is not None and low is None and x.dtype == torch.float32
+    return ONEDNN_FP32 and low is None and onednn.available(x)
 
 
 def _rows_times(a: torch.Tensor, w_t: torch.Tensor) -> torch.Tensor:
-    """a (n, Ci) @ w_t.T, w_t (Co, Ci) contiguous: oneDNN's linear (float32)."""
-    return _LINEAR(a, w_t, None, "none", [], "")
+    return onednn.rows_times(a, w_t)
 
 
 Gather = Tuple[torch.Tensor, np.ndarray, int, int, torch.Tensor]  # buf[:b - a] = x[rows[a:b]]: (x, rows, a, b, buf)
