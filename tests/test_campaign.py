@@ -565,3 +565,20 @@ def test_welch_matches_scipy_and_the_pool_column_stays_on_one_machine(tmp_path):
     # the unpaired design's power: 2 sqrt(5^2 / 20 + 1.414^2 / 5) = 2.57
     assert "scratch spreads 5.00 (n=3), the positive control 1.41 (n=2); a pool of 20 scratch runs, shared by every " \
            "init, and 5 runs per pre-trained init would resolve ±2.57 mAP" in report.build(store, "v2")
+
+
+def test_null_pool_holds_every_init_that_must_equal_scratch_on_one_machine(tmp_path):
+    store = ResultStore(tmp_path)
+    runs = [("scratch", 0, 60.0, "A"), ("scratch_jitter", 0, 70.0, "A"), ("random_reseed", 1, 65.0, "A"),
+            ("scratch", 3, 99.0, "B"), ("supervised", 0, 74.0, "A"), ("supervised", 1, 76.0, "A"),
+            ("trail", 0, 66.0, "A"), ("trail", 1, 64.0, "A")]
+    for init, k, v, cpu in runs:
+        spec = RunSpec("v2", init, 0.2, k, k)
+        store.write(spec, _record(spec, v, v, cpu=f"cpu {cpu}"))
+    line = report.null_pool_line(store.records("v2"), "final")
+    null = [60.0, 70.0, 65.0]  # machine B's 99 stays out
+    assert line.startswith("- the null pool at 20% (last-epoch weights, cpu A): 3 runs of inits that must equal "
+                           "scratch (scratch, its 1e-6 nudge, a re-seeded random backbone) read 65.00 ± 5.00 (std)")
+    assert f"Positive control: backbone trained with labels {stats.format_welch(stats.welch([74.0, 76.0], null))}" in line
+    assert f"TraIL-Det {stats.format_welch(stats.welch([66.0, 64.0], null))}" in line
+    assert report.null_pool_line([], "final") is None

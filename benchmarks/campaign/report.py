@@ -240,9 +240,9 @@ def power_lines(records: Sequence[Dict], protocol: str) -> List[str]:
     chaos = chaos_line(records, readout)
     if chaos:
         out.append(chaos)
-    pool = pool_design_line(records, readout)
-    if pool:
-        out.append(pool)
+    for line in (null_pool_line(records, readout), pool_design_line(records, readout)):
+        if line:
+            out.append(line)
     for ratio in sorted({r["ratio"] for r in records} - {0.2}):
         p = equal_init_pairs(records, readout, ratio)
         if p is not None and p["n"]:
@@ -270,6 +270,32 @@ def chaos_line(records: Sequence[Dict], weights: str, ratio: float = 0.2) -> Opt
             f"(relative) moves a run by {', '.join(f'{d:+.2f}' for d in jit['diffs'])} mAP (n={jit['n']}; root "
             f"mean square {rms:.2f}{versus}): a perturbation at float32 rounding spreads the runs "
             f"{'as far as' if neg_rms is None or rms >= 0.5 * neg_rms else 'less than'} a new random draw.")
+
+
+NULL_INITS = ("scratch", "scratch_jitter", "random_reseed")  # inits that must equal scratch
+
+
+def null_pool_line(records: Sequence[Dict], weights: str, ratio: float = 0.2) -> Optional[str]:
+    """Every run of an init that must equal scratch (scratch, its 1e-6 nudge, a re-seeded random backbone) on the
+    machine of most positive-control runs, pooled: once the chaos control shows that any rounding-size change
+    re-draws a run, these are all draws of one distribution, and the pooled mean is scratch's best estimate.
+    Each other init measured there is given against it (unpaired, Welch)."""
+    null = [r for init in NULL_INITS for r in select(records, init, ratio)]
+    sup = pooled_runs(select(records, "supervised", ratio), null, weights)
+    if sup is None:
+        return None
+    where = sup["machine"]
+    vals = [value(r, weights) for r in null if machine(r) == where and value(r, weights) is not None]
+    against = []
+    for init in INITS:
+        if init in NULL_INITS:
+            continue
+        diff = pooled_runs(select(records, init, ratio), null, weights)
+        if diff is not None and diff["machine"] == where:
+            against.append(f"{LABELS[init]} {stats.format_welch(diff)}")
+    return (f"- the null pool at {ratio:.0%} ({WEIGHT_LABELS[weights]}, {where}): {len(vals)} runs of inits that must "
+            f"equal scratch (scratch, its 1e-6 nudge, a re-seeded random backbone) read {stats.mean(vals):.2f} ± "
+            f"{stats.std(vals):.2f} (std); against it: " + "; ".join(against) + ".")
 
 
 def pool_design_line(records: Sequence[Dict], weights: str, ratio: float = 0.2, pool: int = 20,
