@@ -139,6 +139,8 @@ def test_report_from_result_files(tmp_path):
     body = readme.read_text()
     assert "| stale |" not in body and body.endswith("after\n") and body.startswith("# x\n")
     assert "| Positive control: backbone trained with labels | 21.33 ± 1.53 | +10.00 ± " in body
+    sup_row = next(line for line in body.splitlines() if line.startswith("| Positive control"))
+    assert sup_row.endswith(" runs) | 3 |")  # its unpaired difference to the null pool, then N
     bench = tmp_path / "BENCHMARKS.md"
     bench.write_text(f"# B\nprose\n{report.REPORT_BEGIN}\nold table\n{report.REPORT_END}\nmore prose\n")
     assert report.update_benchmarks_md(bench, store, "v2")

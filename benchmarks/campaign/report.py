@@ -495,10 +495,12 @@ README_BEGIN, README_END = "<!-- campaign-v2-rows -->", "<!-- /campaign-v2-rows 
 
 
 def readme_rows(store: ResultStore, protocol: str = "v2", ratio: float = 0.2) -> List[str]:
-    """The README's results rows: each init's mean (the protocol's read-out) and its paired difference to scratch."""
+    """The README's results rows: each init's mean (the protocol's read-out), its paired difference to scratch and
+    its unpaired difference to the null pool (`null_pool_line`)."""
     records = store.records(protocol) if (store.root / protocol).is_dir() else []
     readout = readout_of(protocol)
     scratch = select(records, "scratch", ratio)
+    null = [r for init in NULL_INITS for r in select(records, init, ratio)]
     rows = []
     for init in INITS:
         runs = by_seed(select(records, init, ratio), readout)
@@ -507,7 +509,10 @@ def readme_rows(store: ResultStore, protocol: str = "v2", ratio: float = 0.2) ->
         vals = list(runs.values())
         level = f"{stats.mean(vals):.2f}" + (f" ± {stats.std(vals):.2f}" if len(vals) > 1 else "")
         diff = "—" if init == "scratch" else format_pair(paired_runs(select(records, init, ratio), scratch, readout))
-        rows.append(f"| {LABELS[init]} | {level} | {diff} | {len(vals)} |")
+        pooled = (None if init in NULL_INITS else
+                  pooled_runs(select(records, init, ratio), null, readout))
+        rows.append(f"| {LABELS[init]} | {level} | {diff} | {stats.format_welch(pooled) if pooled else '—'} | "
+                    f"{len(vals)} |")
     return rows
 
 
