@@ -36,6 +36,7 @@ OPTIONAL_KEYS = {
     "OPTIMIZATION.LR_SCALE": {},
     "OPTIMIZATION.USE_AMP": False,  # as --use_amp (engine/amp.py): bf16 autocast on CPUs with AVX512-BF16 / AMX
     "MODEL.BACKBONE_2D.CHANNELS_LAST": False,  # True: channels_last BEV convs in float32 too (base_bev_backbone.py)  # --set OPTIMIZATION.LR_SCALE backbone_3d:0.1,backbone_2d:0.1
+    "MODEL.MAP_TO_BEV.CHANNELS_LAST": False,  # True: HeightCompression's map scattered channels_last (set with the above)
     "MODEL.TRAIL.ENCODER": "mae",  # TraIL-Det cfgs older than the key: --set MODEL.TRAIL.ENCODER proposalcontrast
     "MODEL.TRAIL.DESCRIPTOR.POINTS": "cloud",  # what the TraIL is computed over (trail_pretrain.py)
     "MODEL.TRAIL.DESCRIPTOR.ROWS": "rank",  # how the TraIL meets the neighbour tokens (trail/rows.py)
