@@ -3,7 +3,8 @@
 Two paths with the same maths:
 * CPU (float32/float64), behind an autograd.Function: for small channel counts a fused numba
   gather-GEMM-scatter micro-kernel (serial: no OpenMP region to stall on a busy core); for large ones
-  numba gathers the rows of each offset, torch.mm multiplies them and numba scatter-adds them in pair order
+  numba gathers the rows of each offset, oneDNN's linear (`ops.onednn`, torch.mm's bits; torch.mm where it is
+  missing) multiplies them and numba scatter-adds them in pair order
   (at more than one torch thread the scatter-add and the next offset's gathers run as one numba parallel
   region, split by output row / by pair, see `_RowMover`).
   Either way the summation order is fixed, so results are bit-identical from run to run and at any
