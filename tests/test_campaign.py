@@ -584,3 +584,16 @@ def test_null_pool_holds_every_init_that_must_equal_scratch_on_one_machine(tmp_p
     assert f"Positive control: backbone trained with labels {stats.format_welch(stats.welch([74.0, 76.0], null))}" in line
     assert f"TraIL-Det {stats.format_welch(stats.welch([66.0, 64.0], null))}" in line
     assert report.null_pool_line([], "final") is None
+
+
+def test_divergence_starts_at_the_nudge_and_is_measured_every_epoch(tmp_path):
+    """--divergence: scratch's own init and its 1e-6 nudge, both loaded; the distance before training is the
+    nudge's size (~1e-6 of the norm) and is given after every epoch."""
+    from benchmarks.campaign import repeat
+
+    rows = repeat.divergence("smoke", tmp_path, steps=3, seed=1)
+    assert [r["steps"] for r in rows] == [0, 1, 2, 3]
+    assert 3e-7 < rows[0]["relative_backbone_distance"] < 3e-6, rows[0]
+    assert all(r["relative_backbone_distance"] > 0 for r in rows)
+    for folder in ("own", "nudged"):
+        assert (tmp_path / "repeat" / "divergence_seed1" / folder / "run.log").read_text().count("pretrained") >= 1
