@@ -532,6 +532,7 @@ def test_cuda_equals_cpu():
     assert torch.equal(mid.out_indices.cpu(), y_cpu.indice_dict["d"].out_indices)
 
 
+@requires_numba
 def test_onednn_float32_gemms_equal_torch_mm(monkeypatch):
     """The wide layers' float32 GEMMs through oneDNN's linear (bucketed row counts, padded rows never scattered)
     give torch.mm's bits: forward, grad_x and grad_w, over SubM, strided and inverse convs."""
