@@ -253,6 +253,10 @@ def power_lines(records: Sequence[Dict], protocol: str) -> List[str]:
     return out
 
 
+def _rms(diffs: Sequence[float]) -> float:
+    return math.sqrt(sum(d * d for d in diffs) / len(diffs))
+
+
 def chaos_line(records: Sequence[Dict], weights: str, ratio: float = 0.2) -> Optional[str]:
     """The chaos control beside the negative control: scratch against its own backbone nudged by 1e-6 (paired by
     seed). If a nudge that small spreads the runs as far as a new random backbone does, the spread is training's
@@ -260,10 +264,9 @@ def chaos_line(records: Sequence[Dict], weights: str, ratio: float = 0.2) -> Opt
     jit = paired_runs(select(records, "scratch_jitter", ratio), select(records, "scratch", ratio), weights)
     if jit is None or not jit["n"]:
         return None
-    rms = math.sqrt(sum(d * d for d in jit["diffs"]) / len(jit["diffs"]))
+    rms = _rms(jit["diffs"])
     neg = equal_init_pairs(records, weights, ratio)
-    neg_rms = (math.sqrt(sum(d * d for d in neg["diffs"]) / len(neg["diffs"]))
-               if neg is not None and neg["n"] else None)
+    neg_rms = _rms(neg["diffs"]) if neg is not None and neg["n"] else None
     versus = (f", against {neg_rms:.2f} for the re-seeded random backbone (n={neg['n']})" if neg_rms is not None
               else "")
     return (f"- chaos control at {ratio:.0%}, {WEIGHT_LABELS[weights]}: scratch's own backbone nudged by 1e-6 "
@@ -334,10 +337,6 @@ def schedule_table(store: ResultStore, protocol: str) -> List[str]:
         return []
     return [f"Scratch at 20 % against the schedule ({WEIGHT_LABELS[readout_of(protocol)]}):", "",
             "| steps | mean mAP | std | runs |", "|---:|---:|---:|---|"] + rows + [""]
-
-
-def _rms(diffs: Sequence[float]) -> float:
-    return math.sqrt(sum(d * d for d in diffs) / len(diffs))
 
 
 def precision_table(store: ResultStore, protocol: str) -> List[str]:

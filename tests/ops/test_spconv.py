@@ -9,7 +9,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import pcdet_trail.ops.spconv as spconv
-from pcdet_trail.ops import _numba
+from pcdet_trail.ops import _numba, onednn
 from pcdet_trail.ops.spconv import functional, rulebook
 from pcdet_trail.ops.spconv.functional import sparse_conv_features
 from pcdet_trail.ops.spconv.rulebook import build_conv_rulebook, build_subm_rulebook
@@ -536,7 +536,7 @@ def test_cuda_equals_cpu():
 def test_onednn_float32_gemms_equal_torch_mm(monkeypatch):
     """The wide layers' float32 GEMMs through oneDNN's linear (bucketed row counts, padded rows never scattered)
     give torch.mm's bits: forward, grad_x and grad_w, over SubM, strided and inverse convs."""
-    if functional._LINEAR is None:
+    if onednn.LINEAR is None:
         pytest.skip("this torch build has no torch.ops.mkldnn._linear_pointwise: torch.mm runs instead")
     x = random_tensor(2500, 48, shape=[12, 44, 40], seed=5)
     net = spconv.SparseSequential(spconv.SubMConv3d(48, 48, 3, indice_key="s"),

@@ -80,7 +80,6 @@ def _mm_into(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor, low: Optional[
 # these (rows, 64) @ (64, 64) products on an AMD EPYC, same bits). Row counts are bucketed as in bf16 (`ROW_BUCKET`),
 # so oneDNN's primitive cache hits.
 ONEDNN_FP32 = True
-_LINEAR = onednn.LINEAR
 
 
 def _use_onednn(x: torch.Tensor, low: Optional[torch.dtype]) -> bool:
