@@ -34,6 +34,8 @@
 #   QUICKSTART_BATCH=2              batch size
 #   QUICKSTART_WORKERS=0            dataloader workers
 #   QUICKSTART_SEED=0               simulator, label-subset and fine-tuning seed (same seed, same data)
+#   QUICKSTART_PRECISION=auto       fine-tunings' arithmetic: auto (bf16 autocast on a CPU with AMX / AVX512-BF16,
+#                                   else float32), fp32 or bf16; the line "arithmetic: ..." says which ran and why
 #   QUICKSTART_VIS_FRAMES=4         val frames drawn as bird's-eye views
 #   QUICKSTART_DATA=data/quickstart_kitti   where the data set goes (QUICKSTART_PRETRAIN=1: also <it>_unlabeled)
 #   QUICKSTART_OUT=output/quickstart        experiment folder (finetune_scratch/, finetune_trail/, vis/, pretrain/)
@@ -63,4 +65,4 @@ exec "$PY" -m pcdet_trail.engine.quickstart \
   --pretrain_frames "${QUICKSTART_PRETRAIN_FRAMES:-200}" --pretrain_epochs "${QUICKSTART_PRETRAIN_EPOCHS:-4}" \
   --pretrain_batch "${QUICKSTART_PRETRAIN_BATCH:-1}" \
   --jobs "${QUICKSTART_JOBS:-2}" --batch "${QUICKSTART_BATCH:-2}" --workers "${QUICKSTART_WORKERS:-0}" \
-  --vis_frames "${QUICKSTART_VIS_FRAMES:-4}" --start_time "${START}" ${EXTRA[@]+"${EXTRA[@]}"}
+  --vis_frames "${QUICKSTART_VIS_FRAMES:-4}" --precision "${QUICKSTART_PRECISION:-auto}" --start_time "${START}" ${EXTRA[@]+"${EXTRA[@]}"}

@@ -183,7 +183,7 @@ def test_smoke_campaign_end_to_end_and_resume(tmp_path, capsys):
     mtimes = [f.stat().st_mtime for f in files]
     assert campaign_main(args) == 0
     out = capsys.readouterr().out
-    assert "0 runs to go; float32 (bf16 autocast stays opt-in" in out and "this CPU has" in out
+    assert "0 runs to go; float32 (protocol smoke; this CPU has" in out  # which arithmetic, and why
     assert [f.stat().st_mtime for f in files] == mtimes
 
     # post hoc: the mean of the last 2 checkpoints' evaluations, added to the records (nothing else changes)

@@ -21,22 +21,16 @@ from typing import List, Optional, Sequence
 
 from benchmarks.campaign import report
 from benchmarks.campaign.plan import INITS, PLANS, RunSpec, build_plan
-from benchmarks.campaign.protocols import DEFAULT_PROTOCOL, PROTOCOLS, get_protocol
+from benchmarks.campaign.protocols import PROTOCOLS, check_precision, default_protocol, get_protocol, precision_line
 from benchmarks.campaign.runner import REPO, Runner
 from benchmarks.campaign.store import DEFAULT_RESULTS, ResultStore, spec_of
-
-
-def precision_line() -> str:
-    """Which arithmetic the fine-tunings run in, and why (issue 36: bf16 stays opt-in until measured)."""
-    from pcdet_trail.utils.cpu_features import precision_note
-
-    return precision_note()
 
 
 def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m benchmarks.campaign", description=__doc__.split("\n\n")[0])
     p.add_argument("action", choices=("run", "list", "report", "posthoc"))
-    p.add_argument("--protocol", default=DEFAULT_PROTOCOL, choices=sorted(PROTOCOLS))
+    p.add_argument("--protocol", default=None, choices=sorted(PROTOCOLS),
+                   help="default: v2_s800, in bf16 (v2_s800_bf16) on a CPU with AMX or AVX512-BF16")
     p.add_argument("--plan", default="instrument", choices=PLANS)
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     p.add_argument("--inits", nargs="+", default=["scratch", "supervised", "random_reseed"], choices=INITS,
@@ -59,6 +53,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     p.add_argument("--benchmarks_md", default=None,
                    help="report: rewrite the generated tables between this file's campaign-report markers")
     args = p.parse_args(argv)
+    if args.protocol is None:
+        args.protocol = default_protocol()
     for r in args.ratios:
         if not 0.0 < r <= 1.0:
             p.error(f"--ratios: {r} is not in (0, 1]")
@@ -92,8 +88,10 @@ def commit_result(path: Path, spec: RunSpec, record: dict, lock: threading.Lock,
 
 
 def run(args: argparse.Namespace) -> int:
+    protocol = get_protocol(args.protocol)
+    check_precision(protocol)
     store = ResultStore(Path(args.results))
-    runner = Runner(get_protocol(args.protocol), Path(args.work), store, bootstrap=args.bootstrap)
+    runner = Runner(protocol, Path(args.work), store, bootstrap=args.bootstrap)
     plan = plan_of(args)
     for spec in plan:
         if store.has(spec):  # a result of a self-supervised init counts only for the cfg it was made with
@@ -101,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
     todo = [s for s in plan if not store.has(s)]
     if args.max_runs is not None:
         todo = todo[:args.max_runs]
-    print(f"[campaign] {args.plan} on {args.protocol}: {len(todo)} runs to go; {precision_line()}", flush=True)
+    print(f"[campaign] {args.plan} on {args.protocol}: {len(todo)} runs to go; {precision_line(protocol)}", flush=True)
     lock, counter = threading.Lock(), iter(range(1, len(todo) + 1))
 
     def one(spec: RunSpec) -> None:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Dict, Tuple
+from typing import Dict, Optional, Tuple
 
 
 @dataclass(frozen=True)
@@ -51,6 +51,12 @@ class Protocol:
         target = max(1, round(0.4 * epochs / self.kept_checkpoints))
         return max(d for d in range(1, target + 1) if epochs % d == 0)
 
+    @property
+    def precision(self) -> str:
+        """'bf16' when the fine-tunings run under `OPTIMIZATION.USE_AMP` (bf16 autocast on the CPU), else 'float32'."""
+        pairs = dict(zip(self.finetune_sets[0::2], self.finetune_sets[1::2]))
+        return "bf16" if str(pairs.get("OPTIMIZATION.USE_AMP", "")).lower() == "true" else "float32"
+
     def as_dict(self) -> Dict:
         return asdict(self)
 
@@ -80,9 +86,46 @@ PROTOCOLS: Dict[str, Protocol] = {
     "smoke": Protocol("smoke", "8 simulated frames, 4 steps", kitti_frames=8, finetune_iters=4, pretrain_frames=8,
                       pretrain_iters=4, kept_checkpoints=2, precise_bn_passes=1),
 }
-DEFAULT_PROTOCOL = "v2"
+DEFAULT_PROTOCOL = "v2_s800"  # protocol v2 at the steps where scratch has stopped rising (BENCHMARKS.md)
 PRECISION_SIBLING = {"v2_s800": "v2_s800_bf16"}  # a protocol -> the same runs in bf16
 SCHEDULE_FAMILY = {"v2": ("v2_s200", "v2", "v2_s800", "v2_s1600")}  # protocols that differ from the key's in steps only
+
+
+def default_protocol(support=None) -> str:
+    """The campaign's protocol when none is named: DEFAULT_PROTOCOL, in bf16 (its PRECISION_SIBLING) on a CPU
+    with native bf16 instructions (`pcdet_trail.engine.precision`: measured inside the protocol's noise at about
+    half the wall time); `support` None detects the CPU."""
+    from pcdet_trail.engine.precision import choose
+
+    return PRECISION_SIBLING[DEFAULT_PROTOCOL] if choose("auto", "cpu", support).use_amp else DEFAULT_PROTOCOL
+
+
+def precision_line(protocol: Protocol, support=None) -> str:
+    """Which arithmetic `protocol`'s fine-tunings run in, and why (printed when a campaign starts)."""
+    from pcdet_trail.utils.cpu_features import bf16_support
+
+    support = bf16_support() if support is None else support
+    cpu = f"this CPU has {', '.join(support.flags)}" if support.supported else f"this CPU has no {support.missing}"
+    if protocol.precision == "bf16":
+        return f"bf16 autocast of backbone_3d / backbone_2d (protocol {protocol.name} sets OPTIMIZATION.USE_AMP; {cpu})"
+    sibling = PRECISION_SIBLING.get(protocol.name)
+    return f"float32 (protocol {protocol.name}" + (f"; its bf16 runs are {sibling}" if sibling else "") + f"; {cpu})"
+
+
+def check_precision(protocol: Protocol, support=None, force: Optional[bool] = None) -> None:
+    """A bf16 protocol on a CPU without bf16 instructions would run in float32 under the bf16 name: refuse."""
+    from pcdet_trail.utils.cpu_features import bf16_support, force_bf16_requested, FORCE_BF16_ENV
+
+    if protocol.precision != "bf16":
+        return
+    support = bf16_support() if support is None else support
+    force = force_bf16_requested() if force is None else force
+    if not support.supported and not force:
+        base = next((k for k, v in PRECISION_SIBLING.items() if v == protocol.name), None)
+        raise SystemExit(f"campaign: error: protocol '{protocol.name}' fine-tunes in bf16, and this CPU has no "
+                         f"{support.missing}: its runs would be float32 under a bf16 name. Run "
+                         + (f"'{base}' " if base else "a float32 protocol ") + f"instead (or set {FORCE_BF16_ENV}=1 "
+                         f"for emulated bf16, slower than float32)")
 
 
 def get_protocol(name: str) -> Protocol:

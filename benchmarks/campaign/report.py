@@ -481,6 +481,9 @@ def headline(store: ResultStore, protocol: str = "v2", ratio: float = 0.2) -> Li
             lines.append(f"  {LABELS[init]} − scratch: {format_pair(diff)}")
     if not (paired_runs(select(records, "trail", ratio), scratch_runs, readout) or {}).get("n"):
         lines.append(f"  TraIL-Det has not been measured on protocol {protocol} yet: no gain of it is established.")
+    for extra in (null_pool_line(records, readout, ratio), chaos_line(records, readout, ratio)):
+        if extra is not None:  # "- the null pool ...": the pooled comparison; "- chaos control ...": why it is pooled
+            lines.append("  " + extra[2:])
     equal = equal_init_pairs(records, readout)
     if equal is not None and equal.get("std") is not None:
         lines.append(f"One run is not the result: two inits that must be equal differ by {equal['std']:.2f} mAP "

@@ -45,6 +45,8 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from pcdet_trail.config import ROOT_DIR as REPO
+from pcdet_trail.engine.precision import CHOICES as PRECISION_CHOICES
+from pcdet_trail.engine.precision import choose as choose_precision
 from pcdet_trail.utils.common_utils import CONSOLE_LEVEL_ENV
 from pcdet_trail.utils.errors import PcdetTrailError
 from pcdet_trail.utils.pickle_io import load_pickle
@@ -57,6 +59,7 @@ DIFFICULTIES = ("easy", "moderate", "hard")
 # (the README's measurement); a TrailPretrain iteration (2 scenes, 4 views) measured 0.8x its CPU time.
 SEC_PER_FRAME_SIM = 0.8
 SEC_PER_ITER = {"pretrain": 1.0, "finetune": 1.0, "finetune_parallel": 1.6}  # parallel: two runs, a core each
+HEADLINE_PROTOCOL = "v2_s800"  # the campaign protocol whose figures close the quickstart (benchmarks/results/v2_s800)
 ZOO_CKPT = "model_zoo/second_tiny_trail_sim_kitti.pth.xz"  # its card: model_zoo/second_tiny_trail_sim_kitti.json
 PRETRAIN_SEED = 0  # torch / numpy seed of the pre-training (the model zoo entry's)
 UNLABELED_SEED = 7  # simulator seed of the unlabelled pre-training set (the model zoo entry's; fine-tuning set: 0)
@@ -69,8 +72,8 @@ LOG_TAIL_LINES = 20  # printed from a failed run's log file: what it did before 
 
 
 def campaign_lines(results: Optional[Path] = None) -> List[str]:
-    """The benchmark's protocol-v2 figures (benchmarks/results/v2, `python -m benchmarks.campaign`), when this is
-    a checkout that holds them; [] otherwise."""
+    """The benchmark's protocol-v2 figures (benchmarks/results/<HEADLINE_PROTOCOL>, `python -m benchmarks.campaign`),
+    when this is a checkout that holds them; [] otherwise."""
     results = Path(results) if results is not None else REPO / "benchmarks" / "results"
     if not (REPO / "benchmarks" / "campaign").is_dir():
         return []
@@ -79,7 +82,7 @@ def campaign_lines(results: Optional[Path] = None) -> List[str]:
     from benchmarks.campaign.report import headline
     from benchmarks.campaign.store import ResultStore
 
-    return headline(ResultStore(results), "v2")
+    return headline(ResultStore(results), HEADLINE_PROTOCOL)
 
 
 class QuickstartError(PcdetTrailError):
@@ -281,6 +284,7 @@ class Quickstart:
         self.pre_dir = self.out / "pretrain"
         self.unlabeled = Path(f"{self.data}_unlabeled")  # --pretrain: the pre-training set (no labels)
         self.parallel = args.jobs >= 2 and (os.cpu_count() or 1) >= 2
+        self.precision = choose_precision(args.precision)  # fine-tunings' arithmetic (pre-training: float32)
 
     def pretrained_ckpt(self) -> Path:
         if self.args.pretrain:
@@ -401,6 +405,8 @@ class Quickstart:
             if not ckpt.is_file():
                 raise QuickstartError(f"pre-trained checkpoint {ckpt} missing: run the pre-training stage first")
             extra = ["--pretrained_model", ckpt]
+        if self.precision.use_amp:
+            extra.append("--use_amp")
         return self._train_cmd(FINETUNE_CFG, self.runs[which], self.finetune_epochs,
                                ["DATA_CONFIG.LABEL_RATIO", a.label_ratio, "DATA_CONFIG.LABEL_RATIO_SEED", a.seed],
                                self.data, a.seed, extra)
@@ -409,11 +415,9 @@ class Quickstart:
         _run(self.finetune_cmd(which), f"fine-tuning ({which})", self.runs[which])
 
     def finetune_both(self) -> None:
-        from pcdet_trail.utils.cpu_features import precision_note
-
         todo = [w for w, r in self.runs.items()
                 if not (_result_dir(r, self.finetune_epochs) / "result.txt").is_file()]
-        print(f"arithmetic: {precision_note()}", flush=True)
+        print(f"arithmetic: {self.precision.reason}", flush=True)
         if not self.parallel:
             for which in todo:
                 self.finetune(which)
@@ -466,8 +470,10 @@ class Quickstart:
         if not bench or not bench.get("per_seed"):
             return []
         mine = {"frames": a.frames, "label_ratio": a.label_ratio, "batch": a.batch,
-                "steps": _train_iters(self.n_labelled, a.batch, self.finetune_epochs)}
-        same = all(bench["finetune"].get(k) == v for k, v in mine.items())
+                "steps": _train_iters(self.n_labelled, a.batch, self.finetune_epochs),
+                "precision": self.precision.name}
+        theirs = {"precision": "float32", **bench["finetune"]}  # cards before 2026-12-25 name no precision: float32
+        same = all(theirs.get(k) == v for k, v in mine.items())
         verdict = ""
         if "established" in bench:
             if bench.get("ci95") is None:
@@ -480,9 +486,10 @@ class Quickstart:
         lines = [f"The benchmark ({bench['where']}) fine-tuned this backbone on seeds {', '.join(bench['per_seed'])}: "
                  f"TraIL-Det - scratch {bench['gain']}{verdict}."]
         if not same:
-            f = bench["finetune"]
+            f = theirs
             lines.append(f"(Its fine-tunings: {f['frames']} frames, {f['label_ratio']:.0%} labelled, {f['steps']} "
-                         f"steps; this run: {a.frames} frames, {mine['steps']} steps: another, smaller setting.)")
+                         f"steps, {f['precision']}; this run: {a.frames} frames, {mine['steps']} steps, "
+                         f"{mine['precision']}: another setting, so its figures are not this run's.)")
             return lines
         runs = bench["per_seed"].get(str(a.seed))
         if runs is not None:
@@ -573,6 +580,9 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     p.add_argument("--log_interval", type=int, default=10)
     p.add_argument("--vis_frames", type=int, default=4, help="val frames drawn as bird's-eye views")
     p.add_argument("--score_thresh", type=float, default=0.3)
+    p.add_argument("--precision", default="auto", choices=PRECISION_CHOICES,
+                   help="the fine-tunings' arithmetic: auto (bf16 autocast on a CPU with AMX / AVX512-BF16, else "
+                        "float32), fp32 or bf16")
     p.add_argument("--start_time", type=float, default=None, help="epoch seconds the run began (ETA includes it)")
     args = p.parse_args(argv)
     for key in ("frames", "pretrain_frames", "pretrain_epochs", "pretrain_batch", "finetune_iters", "batch", "jobs"):

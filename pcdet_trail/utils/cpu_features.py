@@ -150,12 +150,3 @@ def cap_workers(requested: int, cpus: Optional[Iterable[int]] = None) -> Tuple[i
         return requested, None
     return limit, (f"--workers {requested} capped to {limit}: this process may use {limit} CPU(s) "
                    f"(os.sched_getaffinity)")
-
-
-def precision_note() -> str:
-    """Which arithmetic a fine-tuning runs in by default, and why (bf16 autocast stays opt-in, `--use_amp` /
-    `OPTIMIZATION.USE_AMP`, until its accuracy is measured on the label-efficiency protocol)."""
-    support = bf16_support()
-    cpu = (f"this CPU has {', '.join(support.flags)}" if support.supported
-           else f"this CPU has no {support.missing}")
-    return f"float32 (bf16 autocast stays opt-in until its accuracy is measured on the protocol; {cpu})"

@@ -14,6 +14,7 @@ import pytest
 
 from pcdet_trail.engine.quickstart import (PRIOR_S, Progress, QuickstartError, Stage, _fmt, _run, ap_table,
                                           campaign_lines, child_env, format_table1, moderate_mean)
+from pcdet_trail.engine.precision import choose as choose_precision
 from pcdet_trail.utils.common_utils import CONSOLE_LEVEL_ENV
 
 REPO = Path(__file__).resolve().parents[2]
@@ -129,9 +130,11 @@ def test_quickstart_tiny_end_to_end(tmp_path):
     for noise in QUIET_IN_CONSOLE:
         assert noise in scratch_log, noise
     _check_table(proc, out)
-    assert "another, smaller setting" in proc.stdout  # 4 frames, 1 epoch: not the card's settings
-    assert "arithmetic: float32 (bf16 autocast stays opt-in" in proc.stdout  # which path ran, and why
-    assert "protocol v2" in proc.stdout and "One run is not the result" in proc.stdout  # the campaign's figures
+    assert "another setting, so its figures" in proc.stdout  # 4 frames, 1 epoch: not the card's settings
+    auto = choose_precision("auto")  # which path ran, and why: bf16 where the CPU has it (item 4 of issue 36)
+    assert f"arithmetic: {auto.reason}" in proc.stdout
+    assert ("--use_amp" in proc.stdout) == auto.use_amp  # the fine-tunings' printed commands
+    assert "protocol v2_s800" in proc.stdout and "One run is not the result" in proc.stdout  # the campaign's figures
     pngs = {p.name for p in (out / "vis").glob("*.png")}
     assert {"ap_bars.png", "loss_finetune.png"} <= pngs and "loss_pretrain.png" not in pngs
     assert any(n.startswith("bev_compare_") for n in pngs)
@@ -229,17 +232,20 @@ def test_the_benchmarks_figures_are_printed_only_for_the_cards_settings(tmp_path
                           "per_seed": {"0": {"scratch": 14.82, "trail": 15.33}, "1": {"scratch": 20.0, "trail": 19.0}}}}
     (tmp_path / "zoo.json").write_text(json.dumps(card))
     ckpt = str(tmp_path / "zoo.pth.xz")
-    lines = Quickstart(parse_args(["--out", str(tmp_path), "--pretrained_ckpt", ckpt])).benchmark_lines()
+    fp32 = ["--out", str(tmp_path), "--pretrained_ckpt", ckpt, "--precision", "fp32"]  # the card's: no precision
+    lines = Quickstart(parse_args(fp32)).benchmark_lines()
     assert "seeds 0, 1: TraIL-Det - scratch -1.00 ± 0.50 SE" in lines[0] and "no gain is established" in lines[0]
     assert "Its seed 0: scratch 14.82, TraIL-Det 15.33" in lines[1]
-    assert len(Quickstart(parse_args(["--out", str(tmp_path), "--pretrained_ckpt", ckpt, "--seed", "99"]))
-               .benchmark_lines()) == 1
-    other = Quickstart(parse_args(["--out", str(tmp_path), "--pretrained_ckpt", ckpt, "--finetune_iters", "200"]))
-    assert "another, smaller setting" in other.benchmark_lines()[1]
+    assert len(Quickstart(parse_args(fp32 + ["--seed", "99"])).benchmark_lines()) == 1
+    other = Quickstart(parse_args(fp32 + ["--finetune_iters", "200"]))
+    assert "another setting, so its figures are not this run's" in other.benchmark_lines()[1]
+    card["benchmark"]["finetune"]["precision"] = "bf16"  # a card measured in bf16: a float32 run is another setting
+    (tmp_path / "zoo.json").write_text(json.dumps(card))
+    assert "steps, bf16; this run: 80 frames, 400 steps, float32" in Quickstart(parse_args(fp32)).benchmark_lines()[1]
+    card["benchmark"]["finetune"].pop("precision")
     card["benchmark"].update(established=True, ci95=[0.5, 3.0])
     (tmp_path / "zoo.json").write_text(json.dumps(card))
-    assert "a gain is established" in Quickstart(parse_args(["--out", str(tmp_path), "--pretrained_ckpt", ckpt])
-                                                 ).benchmark_lines()[0]
+    assert "a gain is established" in Quickstart(parse_args(fp32)).benchmark_lines()[0]
     assert Quickstart(parse_args(["--out", str(tmp_path), "--pretrain"])).benchmark_lines() == []
 
 
@@ -301,8 +307,24 @@ def test_unlabelled_pretraining_is_the_campaigns_labelled_one_bit_for_bit(tmp_pa
     assert max_weight_difference(*ckpts) == 0.0
 
 
+def test_the_fine_tunings_take_the_chosen_precision(tmp_path):
+    """--precision auto / fp32 / bf16: `--use_amp` in both fine-tuning commands exactly when bf16 runs, never in the
+    pre-training (the zoo entry's command, float32)."""
+    from pcdet_trail.engine.quickstart import Quickstart, parse_args
+
+    ckpt = tmp_path / "zoo.pth.xz"
+    ckpt.write_bytes(b"")
+    for requested in ("auto", "fp32", "bf16"):
+        qs = Quickstart(parse_args(["--out", str(tmp_path), "--pretrained_ckpt", str(ckpt), "--precision", requested]))
+        assert qs.precision == choose_precision(requested)
+        for which in ("scratch", "trail"):
+            assert ("--use_amp" in qs.finetune_cmd(which)) == qs.precision.use_amp
+    assert "--use_amp" not in Quickstart(parse_args(["--out", str(tmp_path), "--pretrain"])).pretrain_cmd()
+    assert not Quickstart(parse_args(["--out", str(tmp_path), "--precision", "fp32"])).precision.use_amp
+
+
 def test_the_protocol_v2_figures_come_from_the_result_files(tmp_path):
-    """The quickstart prints what benchmarks/results/v2 holds: each init's paired difference with its interval,
+    """The quickstart prints what benchmarks/results/v2_s800 holds: each init's paired difference with its interval,
     that TraIL-Det is not measured there until it is, and that one run is not the result."""
     from pcdet_trail.engine.quickstart import campaign_lines
 
@@ -311,13 +333,13 @@ def test_the_protocol_v2_figures_come_from_the_result_files(tmp_path):
                               ("supervised", 1, 21.0), ("random_reseed", 0, 10.5), ("random_reseed", 1, 11.0)]:
         run_id = f"second_{init}_r20_sub{seed}_nui{seed}"
         metrics = {"mAP_3d_R40": value, "mAP_3d_R11": value, "ap": {}}
-        record = {"schema": 1, "run_id": run_id, "protocol": "v2", "init": init, "ratio": 0.2, "subset_seed": seed,
+        record = {"schema": 1, "run_id": run_id, "protocol": "v2_s800", "init": init, "ratio": 0.2, "subset_seed": seed,
                   "nuisance_seed": seed, "metrics": {"final": metrics, "ema": metrics, "final_pbn": metrics}, "command": "python ...",
                   "cfg_sha256": "0" * 64, "cpu": "cpu A", "torch": "2.13.0", "threads": 1, "wall_s": 1.0}
-        (tmp_path / "v2").mkdir(exist_ok=True)
-        (tmp_path / "v2" / f"{run_id}.json").write_text(json.dumps(record))
+        (tmp_path / "v2_s800").mkdir(exist_ok=True)
+        (tmp_path / "v2_s800" / f"{run_id}.json").write_text(json.dumps(record))
     text = "\n".join(campaign_lines(tmp_path))
     assert "scratch 11.00 moderate mAP over 2 seeds" in text
     assert "Positive control: backbone trained with labels − scratch: +9.50 ± 0.50 SE, 95 % [" in text
-    assert "TraIL-Det has not been measured on protocol v2 yet" in text
+    assert "TraIL-Det has not been measured on protocol v2_s800 yet" in text
     assert "differ by 1.06 mAP (paired std over 2 seeds)" in text  # std of +0.5 and -1.0
