@@ -58,6 +58,11 @@ code, cfg_file, batch, data, precision, steps, threads = sys.argv[1:8]
 sys.path.insert(0, code)
 import torch
 torch.set_num_threads(int(threads))
+try:  # what scripts/train.py does at its start (trees before 2026-12-25 have no such module)
+    from pcdet_trail.utils.malloc_tuning import tune_malloc
+    tune_malloc()
+except ImportError:
+    pass
 from easydict import EasyDict
 from pcdet_trail.config import cfg_from_list, cfg_from_yaml_file
 from pcdet_trail.datasets import build_dataloader

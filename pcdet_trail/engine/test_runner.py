@@ -14,6 +14,7 @@ from pcdet_trail.engine.experiment import (experiment_dir, log_run_header, make_
                                            require_file, setup_run, timestamp)
 from pcdet_trail.models import build_network
 from pcdet_trail.utils.errors import MissingFileError, UsageError
+from pcdet_trail.utils.malloc_tuning import tune_malloc
 
 
 def eval_output_dir_for(cfg: Any, args: argparse.Namespace, output_dir: Path) -> Path:
@@ -40,6 +41,7 @@ def main(args: argparse.Namespace, cfg: Any) -> Dict[str, Any]:
     eval_dir.mkdir(parents=True, exist_ok=True)
     logger = make_logger(eval_dir / f"log_eval_{timestamp()}.txt", ctx.rank)
     log_run_header(logger, args, cfg, ctx, args.batch_size)
+    logger.info(tune_malloc())  # freed tensors' memory reused, not re-faulted every batch (bit-identical)
     ckpt_dir = Path(args.ckpt_dir) if args.ckpt_dir is not None else output_dir / "ckpt"
     if args.eval_all and not ckpt_dir.is_dir():
         raise MissingFileError(f"--eval_all: checkpoint folder {ckpt_dir} does not exist (set --ckpt_dir)")

@@ -24,6 +24,7 @@ from pcdet_trail.models import build_network, model_fn_decorator
 from pcdet_trail.utils.checkpoint import check_checkpoint_matches, check_pretrained_overlap
 from pcdet_trail.utils.common_utils import set_random_seed
 from pcdet_trail.utils.cpu_features import cap_workers, configure_threads
+from pcdet_trail.utils.malloc_tuning import tune_malloc
 
 
 def _loader_seed(args: argparse.Namespace) -> Optional[int]:
@@ -108,6 +109,7 @@ def main(args: argparse.Namespace, cfg: Any) -> Dict[str, Any]:
     log_run_header(logger, args, cfg, ctx, args.batch_size)
     if thread_note:
         logger.info(thread_note)
+    logger.info(tune_malloc())  # freed tensors' memory reused, not re-faulted every step (bit-identical)
     if ctx.rank == 0:
         copy_cfg_file(args.cfg_file, output_dir)
         for path in remove_stale_temp_files(ckpt_dir):
