@@ -285,3 +285,21 @@ def test_roipoint_scan_equals_mask_path():
         mask = roipoint.first_points_cyclic(points_in_boxes_mask(points, boxes, GPU_MARGIN), num_sampled)
         assert torch.equal(scan[0], mask[0]) and torch.equal(scan[1], mask[1])
     assert int(scan[1][-1]) == 0
+
+
+def test_max_pool_rows_gradient_goes_to_the_first_maximum_as_max_pool2d():
+    """A padded ball repeats its first neighbour, so its rows tie: the pooled gradient goes to the first of them,
+    as OpenPCDet's F.max_pool2d over (B, C, npoint, nsample) does (amax would split it between the ties)."""
+    groups, size, channels = 5, 4, 3
+    rows = torch.randn(groups, size, channels)
+    rows[:, 2:] = rows[:, :1]  # samples 2 and 3 repeat sample 0
+    rows[0, 0] = rows[0, 1] = 10.0  # and a tie between two distinct samples at the maximum
+    ours = rows.reshape(-1, channels).clone().requires_grad_()
+    theirs = rows.permute(2, 0, 1).unsqueeze(0).clone().requires_grad_()  # (1, C, G, S)
+    grad = torch.randn(groups, channels)
+    shared_mlp.pool_rows(ours, size, "max_pool").backward(grad)
+    pooled = torch.nn.functional.max_pool2d(theirs, kernel_size=[1, size]).squeeze(-1)  # (1, C, G)
+    pooled.backward(grad.t().unsqueeze(0))
+    assert torch.equal(ours.grad.view(groups, size, channels), theirs.grad[0].permute(1, 2, 0))
+    with torch.no_grad():
+        assert torch.equal(shared_mlp.pool_rows(ours, size, "max_pool"), pooled[0].t())

@@ -161,8 +161,9 @@ def pool_rows(features: torch.Tensor, group_size: int, pool_method: Optional[str
     if pool_method is None:
         return features
     grouped = features.view(-1, group_size, features.shape[-1])  # (G, group_size, C)
-    if pool_method == "max_pool":
-        return grouped.amax(dim=1)
+    if pool_method == "max_pool":  # with gradients: to the first maximum, as OpenPCDet's max_pool2d (amax's backward
+        # splits it between ties, which a padded ball's repeated first neighbour makes, at ~4x the cost)
+        return grouped.max(dim=1).values if grouped.requires_grad else grouped.amax(dim=1)
     if pool_method == "avg_pool":
         return grouped.mean(dim=1)
     raise ValueError(f"pool_method: expected 'max_pool' or 'avg_pool', got {pool_method!r}")
