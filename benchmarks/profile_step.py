@@ -178,7 +178,10 @@ def profile(args) -> Dict:
     from pcdet_trail.engine.amp import autocast_regions, resolve_amp
     from pcdet_trail.utils.cpu_features import bf16_support
 
+    from pcdet_trail.utils.malloc_tuning import tune_malloc
+
     torch.set_num_threads(args.threads)
+    tune_malloc()  # as scripts/train.py does (PCDET_TRAIL_MALLOC_TUNING=0: glibc's defaults)
     work = Path(args.work_dir or tempfile.mkdtemp(prefix="profile_step_"))
     data = simulated(work / "kitti", args.frames)
     model, optimizer, loader, cfg = build(args.job, data, args.set)
