@@ -345,6 +345,9 @@ def test_precision_table_pairs_bf16_with_float32(tmp_path):
     assert "| Scratch | -0.25 ± 0.75 SE" in table and "(n=2, above in 1)" in table
     assert "| 0.79 | 1.50x |" in table  # rms of (-1, +0.5); wall time over the same two pairs
     assert "a 1e-6 nudge of scratch's init moves a float32 run by 3.00 (rms, n=1)" in table
+    # the null pools unpaired: bf16 (79.0, 78.5) against float32's scratch + nudge (80, 78, 70, 81)
+    assert "| the null pools (scratch, its 1e-6 nudge, re-seeded; unpaired, Welch) | +1.50 ± 2.51 SE" in table, table
+    assert "(2 vs 4 runs) | — | — |" in table
     assert "bf16 (`v2_s800_bf16`)" in report.build(store, "v2_s800")
 
 

@@ -359,6 +359,11 @@ def precision_table(store: ResultStore, protocol: str) -> List[str]:
         rows.append(f"| {LABELS.get(init, init)} | {format_pair(diff)} | {_rms(diff['diffs']):.2f} | {speed} |")
     if not rows:
         return []
+    pools = pooled_runs([r for i in NULL_INITS for r in select(bf16, i, 0.2)],
+                        [r for i in NULL_INITS for r in select(fp32, i, 0.2)], readout)
+    if pools is not None:  # under chaos a seed cancels nothing: the two null pools, unpaired, are the sharper test
+        rows.append(f"| the null pools (scratch, its 1e-6 nudge, re-seeded; unpaired, Welch) | "
+                    f"{stats.format_welch(pools)} | — | — |")
     scale = []
     jit = paired_runs(select(fp32, "scratch_jitter", 0.2), select(fp32, "scratch", 0.2), readout)
     if jit is not None and jit["n"]:
