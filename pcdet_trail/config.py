@@ -35,6 +35,7 @@ OPTIONAL_KEYS = {
     "OPTIMIZATION.EMA_DECAY": 0.0,  # a weight average saved beside each checkpoint (engine/ema.py); 0: off
     "OPTIMIZATION.LR_SCALE": {},
     "OPTIMIZATION.USE_AMP": False,  # as --use_amp (engine/amp.py): bf16 autocast on CPUs with AVX512-BF16 / AMX
+    "OPTIMIZATION.AMP_MODULES": [],  # the detector's modules autocast under --use_amp; []: backbone_3d, backbone_2d
     "MODEL.BACKBONE_2D.CHANNELS_LAST": False,  # True: channels_last BEV convs in float32 too (base_bev_backbone.py)  # --set OPTIMIZATION.LR_SCALE backbone_3d:0.1,backbone_2d:0.1
     "MODEL.MAP_TO_BEV.CHANNELS_LAST": False,  # True: HeightCompression's map scattered channels_last (set with the above)
     "MODEL.TRAIL.ENCODER": "mae",  # TraIL-Det cfgs older than the key: --set MODEL.TRAIL.ENCODER proposalcontrast
@@ -209,7 +210,9 @@ def cfg_from_list(cfg_list: Sequence[str], config: EasyDict) -> EasyDict:
         leaf = parts[-1]
         if isinstance(node, dict) and leaf not in node and key in OPTIONAL_KEYS:
             default = OPTIONAL_KEYS[key]
-            node[leaf] = _new_dict_from_string(raw, key) if isinstance(default, dict) else _cast_like(raw, default, key)
+            node[leaf] = (_new_dict_from_string(raw, key) if isinstance(default, dict)
+                          else _set_list_from_string(raw, default, key) if isinstance(default, list)
+                          else _cast_like(raw, default, key))
             continue
         if not isinstance(node, dict) or leaf not in node:
             known = ", ".join(map(str, node)) if isinstance(node, dict) else "none"

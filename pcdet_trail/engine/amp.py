@@ -23,6 +23,7 @@ import torch
 import torch.nn as nn
 
 from pcdet_trail.utils import cpu_features
+from pcdet_trail.utils.errors import ConfigError
 
 LOW_PRECISION_MODULES = ("backbone_3d", "backbone_2d")
 _LOGGED: set = set()
@@ -148,8 +149,12 @@ class AmpContext:
     float16 only) for the backward; plain float32 when disabled."""
 
     def __init__(self, device: torch.device, use_amp: bool, init_scale: float = 2.0 ** 16,
-                 force_bf16: Optional[bool] = None, policy: Optional[AmpPolicy] = None):
+                 force_bf16: Optional[bool] = None, policy: Optional[AmpPolicy] = None,
+                 modules: Optional[Sequence[str]] = None):
         self.policy = policy if policy is not None else resolve_amp(device, use_amp, force_bf16)
+        # cfg OPTIMIZATION.AMP_MODULES: the detector's child modules autocast (empty / None: LOW_PRECISION_MODULES)
+        self.modules = tuple(modules) if modules else LOW_PRECISION_MODULES
+        self._checked = self.modules == LOW_PRECISION_MODULES  # the default names whatever a detector has
         self.enabled = self.policy.enabled
         self.dtype = self.policy.dtype
         self.device_type = torch.device(device).type
@@ -161,4 +166,17 @@ class AmpContext:
         """A context for the forward: low-precision regions of `model` (whole forward without a model)."""
         if not self.enabled:
             return contextlib.nullcontext()
-        return autocast_regions(model, self.device_type, self.dtype)
+        if not self._checked and model is not None:
+            check_modules(model, self.modules)
+            self._checked = True
+        return autocast_regions(model, self.device_type, self.dtype, self.modules)
+
+
+def check_modules(model: nn.Module, names: Sequence[str]) -> None:
+    """Every name of cfg OPTIMIZATION.AMP_MODULES is a child module of the detector (else a ConfigError)."""
+    inner = _unwrap(model)
+    children = [n for n, _ in inner.named_children()]
+    missing = [n for n in names if not isinstance(getattr(inner, n, None), nn.Module)]
+    if missing:
+        raise ConfigError(f"OPTIMIZATION.AMP_MODULES: {', '.join(map(repr, missing))} is not a module of "
+                          f"{type(inner).__name__}; expected some of {', '.join(children)}")

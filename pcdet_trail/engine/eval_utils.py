@@ -131,7 +131,8 @@ def eval_one_epoch(cfg: Any, args: Any, model: torch.nn.Module, dataloader: Any,
     model.eval()
     if getattr(args, "fuse", False) and hasattr(model, "fuse_for_inference"):
         model.fuse_for_inference()
-    amp = AmpContext(_model_device(model), bool(getattr(args, "use_amp", False)))
+    amp_modules = (getattr(cfg, "OPTIMIZATION", None) or {}).get("AMP_MODULES") or None  # as in training
+    amp = AmpContext(_model_device(model), bool(getattr(args, "use_amp", False)), modules=amp_modules)
     log_once(logger, amp.policy)
     start = time.time()
     det_annos, metric = _infer_batches(cfg, model, dataloader, rank, final_output_dir if save_to_file else None,

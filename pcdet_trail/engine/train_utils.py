@@ -279,7 +279,8 @@ def train_one_epoch(model: torch.nn.Module, optimizer: Any, train_loader: Iterab
     cur_epoch, total_epochs = epoch_args.get("cur_epoch", 0), epoch_args.get("total_epochs", 1)
     logger = opts.logger or logging.getLogger("pcdet_trail")
     device = next(dist_utils.unwrap_model(model).parameters()).device
-    amp = AmpContext(device, opts.use_amp, opts.optim_cfg.get("LOSS_SCALE_FP16", 2.0 ** 16))
+    amp = AmpContext(device, opts.use_amp, opts.optim_cfg.get("LOSS_SCALE_FP16", 2.0 ** 16),
+                     modules=opts.optim_cfg.get("AMP_MODULES") or None)
     dataloader_iter = epoch_args.get("dataloader_iter")
     if dataloader_iter is None or total_it_each_epoch == len(train_loader):
         dataloader_iter = iter(train_loader)

@@ -273,3 +273,34 @@ def test_pointrcnn_runs_under_forced_bf16(tmp_path):
             model(d16)
     assert d16["point_features"].dtype == torch.float32
     assert _rel(d16["point_features"], d32["point_features"]) < 5e-2
+
+
+def test_amp_modules_choose_the_autocast_regions():
+    """cfg OPTIMIZATION.AMP_MODULES: the named child modules run under autocast, the others in float32; a name the
+    detector does not have is a ConfigError naming the key and the modules it has."""
+    from pcdet_trail.utils.errors import ConfigError
+
+    class Net(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.backbone_3d, self.trail_mae, self.trail_loss = (torch.nn.Linear(4, 4) for _ in range(3))
+
+        def forward(self, x):
+            return self.trail_loss(self.trail_mae(self.backbone_3d(x)))
+
+    net, seen = Net(), {}
+    for name, module in net.named_children():
+        module.register_forward_hook(lambda m, i, o, name=name: seen.__setitem__(name, o.dtype))
+    policy = resolve_amp(torch.device("cpu"), True, force_bf16=True)
+    default = AmpContext(torch.device("cpu"), True, policy=policy)
+    with default.autocast(net):
+        net(torch.randn(2, 4))
+    assert seen == {"backbone_3d": torch.bfloat16, "trail_mae": torch.float32, "trail_loss": torch.float32}
+    wider = AmpContext(torch.device("cpu"), True, policy=policy, modules=["backbone_3d", "trail_mae"])
+    with wider.autocast(net):
+        net(torch.randn(2, 4))
+    assert seen == {"backbone_3d": torch.bfloat16, "trail_mae": torch.bfloat16, "trail_loss": torch.float32}
+    wrong = AmpContext(torch.device("cpu"), True, policy=policy, modules=["backbone_3d", "trail_head"])
+    with pytest.raises(ConfigError, match="OPTIMIZATION.AMP_MODULES: 'trail_head' is not a module of Net; "
+                                          "expected some of backbone_3d, trail_mae, trail_loss"):
+        wrong.autocast(net)
