@@ -500,6 +500,26 @@ def test_endpoint_table_pairs_the_controls_per_endpoint(tmp_path):
     assert "| 78.00 ± 4.24 (n=2) | +1.5 -2.0 | 1.77 | +6.5 +5.5 | 6.00 | +3.39 |" in row
 
 
+def test_null_pool_endpoint_table_pools_the_equal_inits_per_endpoint(tmp_path):
+    """Per endpoint: the null pool (scratch, its nudge, re-seeded) as mean ± std, what 5 runs against it resolve,
+    and each other init against it, unpaired (Welch)."""
+    store = ResultStore(tmp_path)
+    car = {("scratch", 0): 60.0, ("scratch", 1): 70.0, ("scratch_jitter", 1): 64.0, ("random_reseed", 0): 66.0,
+           ("supervised", 0): 72.0, ("supervised", 1): 80.0, ("trail", 0): 61.0}
+    for (init, k), at7 in car.items():
+        spec = RunSpec("v2", init, 0.2, k, k)
+        store.write(spec, _record(spec, at7, at7, Car=at7))
+    text = report.build(store, "v2")
+    assert "Each endpoint against the null pool (20% labels" in text
+    lines = text.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("| endpoint | null pool | resolves |"))
+    assert lines[start].endswith("| Positive control: backbone trained with labels − pool | TraIL-Det − pool |")
+    row = next(line for line in lines[start:] if line.startswith("| Car 3D AP @0.7 |"))
+    # pool 60, 70, 64, 66: mean 65, std 4.163; 2 SE of 5 runs against 4: 2 * 4.163 * sqrt(1/4 + 1/5) = 5.59
+    assert row.startswith("| Car 3D AP @0.7 | 65.00 ± 4.16 (n=4) | ±5.59 | +11.00 ± ")
+    assert row.endswith("(2 vs 4 runs) | -4.00 (n=1) |")  # one TraIL-Det run: its distance from the pool's mean
+
+
 def test_scratch_jitter_is_scratchs_own_backbone_nudged_by_rounding_size(tmp_path, monkeypatch):
     """The chaos control: scratch's seeded backbone with weights x (1 + 1e-6 N(0, 1)); buffers and the head untouched,
     one file per nuisance seed, the same nudge every time."""

@@ -133,3 +133,46 @@ def endpoint_table(records: Sequence[Dict], weights: str, ratio: float) -> List[
             "endpoints other than the official ones need `ap_by_iou`, i.e. the run's predictions, `posthoc`):", "",
             f"| endpoint | scratch | negative control − scratch | noise |{chaos_head[0]} positive control − scratch | "
             "gain | gain / noise |", f"|---|---:|---|---:|{chaos_head[1]}---|---:|---:|"] + rows + [""]
+
+
+def null_pool_endpoint_table(records: Sequence[Dict], weights: str, ratio: float, per_init: int = 5) -> List[str]:
+    """The unpaired design per endpoint: the null pool (every run of an init that must equal scratch, on the machine
+    of most positive-control runs) as mean ± std, each other init against it (Welch), and what `per_init` runs of
+    an init against this pool would resolve (2 SE, if the init spreads like the pool). Under chaos this, not the
+    paired table above, is what an endpoint can resolve."""
+    from benchmarks.campaign import report, stats
+    from benchmarks.campaign.plan import INITS
+
+    positive = [r for r in report.select(records, "supervised", ratio)]
+    if not positive:
+        return []
+    counts: Dict[str, int] = {}
+    for r in positive:
+        counts[report.machine(r)] = counts.get(report.machine(r), 0) + 1
+    where = max(sorted(counts), key=lambda m: counts[m])
+    here = [r for r in records if report.machine(r) == where]
+    null = [r for init in report.NULL_INITS for r in report.select(here, init, ratio)]
+    others = [i for i in INITS if i not in report.NULL_INITS and report.select(here, i, ratio)]
+    rows = []
+    for name in ENDPOINTS:
+        pool = [v for v in (endpoint_value(r, weights, name) for r in null) if v is not None]
+        if len(pool) < 2:
+            continue
+        cells = []
+        for init in others:
+            vals = [v for v in (endpoint_value(r, weights, name) for r in report.select(here, init, ratio))
+                    if v is not None]
+            w = stats.welch(vals, pool)
+            cells.append(stats.format_welch(w) if w is not None else
+                         (" ".join(f"{v - stats.mean(pool):+.2f}" for v in vals) + f" (n={len(vals)})" if vals else "n/a"))
+        spread = stats.std(pool)
+        resolves = 2.0 * spread * (1.0 / len(pool) + 1.0 / per_init) ** 0.5
+        rows.append(f"| {name} | {stats.mean(pool):.2f} ± {spread:.2f} (n={len(pool)}) | ±{resolves:.2f} | "
+                    + " | ".join(cells) + " |")
+    if not rows:
+        return []
+    head = " | ".join(f"{report.LABELS.get(i, i)} − pool" for i in others)
+    return [f"Each endpoint against the null pool ({ratio:.0%} labels, {report.WEIGHT_LABELS[weights]}, {where}: "
+            f"scratch, its 1e-6 nudge and re-seeded backbones pooled; unpaired, Welch; \"resolves\" = 2 SE of "
+            f"{per_init} runs of one init against this pool):", "",
+            f"| endpoint | null pool | resolves | {head} |", "|---|---:|---:|" + "---|" * len(others)] + rows + [""]
