@@ -140,7 +140,7 @@ def test_report_from_result_files(tmp_path):
     assert "| stale |" not in body and body.endswith("after\n") and body.startswith("# x\n")
     assert "| Positive control: backbone trained with labels | 21.33 ± 1.53 | +10.00 ± " in body
     sup_row = next(line for line in body.splitlines() if line.startswith("| Positive control"))
-    assert sup_row.endswith(" runs) | 3 |")  # its unpaired difference to the null pool, then N
+    assert sup_row.endswith(" runs) | — | 3 |")  # unpaired to the null pool, on Car AP over IoU (no curves), N
     bench = tmp_path / "BENCHMARKS.md"
     bench.write_text(f"# B\nprose\n{report.REPORT_BEGIN}\nold table\n{report.REPORT_END}\nmore prose\n")
     assert report.update_benchmarks_md(bench, store, "v2")
@@ -508,9 +508,15 @@ def test_null_pool_endpoint_table_pools_the_equal_inits_per_endpoint(tmp_path):
            ("supervised", 0): 72.0, ("supervised", 1): 80.0, ("trail", 0): 61.0}
     for (init, k), at7 in car.items():
         spec = RunSpec("v2", init, 0.2, k, k)
-        store.write(spec, _record(spec, at7, at7, Car=at7))
+        record = _record(spec, at7, at7, Car=at7)
+        record["metrics"]["final_pbn"]["ap_by_iou"] = {  # Car AP over IoU 0.5-0.8 = at7 + 10
+            "thresholds": [0.5, 0.7], "3d": {"Car": [at7 + 20.0, at7], "Pedestrian": [0.0, 0.0], "Cyclist": [0.0, 0.0]},
+            "bev": {"Car": [at7 + 20.0, at7], "Pedestrian": [0.0, 0.0], "Cyclist": [0.0, 0.0]}}
+        store.write(spec, record)
     text = report.build(store, "v2")
     assert "Each endpoint against the null pool (20% labels" in text
+    sup = next(r for r in report.readme_rows(store, "v2") if r.startswith("| Positive control"))
+    assert sup.endswith("(2 vs 4 runs) | +11.00 ± 4.51 SE, 95 % [-14.36, +36.36] (2 vs 4 runs) | 2 |")  # mAP, Car-IoU
     lines = text.splitlines()
     start = next(i for i, line in enumerate(lines) if line.startswith("| endpoint | null pool | resolves |"))
     assert lines[start].endswith("| Positive control: backbone trained with labels − pool | TraIL-Det − pool |")

@@ -15,10 +15,10 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 from benchmarks.campaign import stats
-from benchmarks.campaign.endpoints import endpoint_table, null_pool_endpoint_table
+from benchmarks.campaign.endpoints import endpoint_table, endpoint_value, null_pool_endpoint_table
 from benchmarks.campaign.plan import INITS
 from benchmarks.campaign.protocols import PRECISION_SIBLING, PROTOCOLS, SCHEDULE_FAMILY
 from benchmarks.campaign.store import REPO, ResultStore
@@ -107,19 +107,21 @@ def paired_runs(first: Sequence[Dict], second: Sequence[Dict], weights: str) -> 
     return out
 
 
-def pooled_runs(first: Sequence[Dict], scratch: Sequence[Dict], weights: str) -> Optional[Dict]:
+def pooled_runs(first: Sequence[Dict], scratch: Sequence[Dict], weights: str,
+                value_of: Optional[Callable[[Dict, str], Optional[float]]] = None) -> Optional[Dict]:
     """first's runs against every scratch run of the same machine (any seeds), unpaired (`stats.welch`): where a
     random start spreads far more than a pre-trained one, a scratch pool shared by every init beats pairing by seed.
     The machine is the one holding most of first's runs (`machine`), so no mean mixes two ISAs' rounding."""
-    mine = [r for r in first if value(r, weights) is not None]
+    value_of = value_of or value  # (record, weights) -> the number compared (default: the mAP)
+    mine = [r for r in first if value_of(r, weights) is not None]
     if not mine:
         return None
     counts: Dict[str, int] = {}
     for r in mine:
         counts[machine(r)] = counts.get(machine(r), 0) + 1
     where = max(sorted(counts), key=lambda m: counts[m])
-    pool = [value(r, weights) for r in scratch if machine(r) == where and value(r, weights) is not None]
-    out = stats.welch([value(r, weights) for r in mine if machine(r) == where], pool)
+    pool = [value_of(r, weights) for r in scratch if machine(r) == where and value_of(r, weights) is not None]
+    out = stats.welch([value_of(r, weights) for r in mine if machine(r) == where], pool)
     if out is not None:
         out["machine"] = where
     return out
@@ -502,9 +504,16 @@ def headline(store: ResultStore, protocol: str = "v2", ratio: float = 0.2) -> Li
 README_BEGIN, README_END = "<!-- campaign-v2-rows -->", "<!-- /campaign-v2-rows -->"
 
 
+CAR_IOU = "Car 3D AP, mean over IoU 0.5–0.8"  # the endpoint that separates the controls best (BENCHMARKS.md)
+
+
+def car_iou_value(record: Dict, weights: str) -> Optional[float]:
+    return endpoint_value(record, weights, CAR_IOU)
+
+
 def readme_rows(store: ResultStore, protocol: str = "v2", ratio: float = 0.2) -> List[str]:
-    """The README's results rows: each init's mean (the protocol's read-out), its paired difference to scratch and
-    its unpaired difference to the null pool (`null_pool_line`)."""
+    """The README's results rows: each init's mean (the protocol's read-out), its paired difference to scratch, its
+    unpaired difference to the null pool (`null_pool_line`), and the same on Car AP over IoU 0.5–0.8 (`CAR_IOU`)."""
     records = store.records(protocol) if (store.root / protocol).is_dir() else []
     readout = readout_of(protocol)
     scratch = select(records, "scratch", ratio)
@@ -519,8 +528,10 @@ def readme_rows(store: ResultStore, protocol: str = "v2", ratio: float = 0.2) ->
         diff = "—" if init == "scratch" else format_pair(paired_runs(select(records, init, ratio), scratch, readout))
         pooled = (None if init in NULL_INITS else
                   pooled_runs(select(records, init, ratio), null, readout))
+        car = (None if init in NULL_INITS else
+               pooled_runs(select(records, init, ratio), null, readout, car_iou_value))
         rows.append(f"| {LABELS[init]} | {level} | {diff} | {stats.format_welch(pooled) if pooled else '—'} | "
-                    f"{len(vals)} |")
+                    f"{stats.format_welch(car) if car else '—'} | {len(vals)} |")
     return rows
 
 
