@@ -517,6 +517,9 @@ def test_null_pool_endpoint_table_pools_the_equal_inits_per_endpoint(tmp_path):
     assert "Each endpoint against the null pool (20% labels" in text
     sup = next(r for r in report.readme_rows(store, "v2") if r.startswith("| Positive control"))
     assert sup.endswith("(2 vs 4 runs) | +11.00 ± 4.51 SE, 95 % [-14.36, +36.36] (2 vs 4 runs) | 2 |")  # mAP, Car-IoU
+    line = report.car_pool_line(store.records("v2"), "final_pbn")
+    assert line.startswith("- on Car 3D AP, mean over IoU 0.5–0.8 (20%, last-epoch weights, precise BN)")
+    assert "Positive control: backbone trained with labels +11.00 ± 4.51 SE" in line and "TraIL-Det" not in line
     lines = text.splitlines()
     start = next(i for i, line in enumerate(lines) if line.startswith("| endpoint | null pool | resolves |"))
     assert lines[start].endswith("| Positive control: backbone trained with labels − pool | TraIL-Det − pool |")

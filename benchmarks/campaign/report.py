@@ -489,7 +489,8 @@ def headline(store: ResultStore, protocol: str = "v2", ratio: float = 0.2) -> Li
             lines.append(f"  {LABELS[init]} − scratch: {format_pair(diff)}")
     if not (paired_runs(select(records, "trail", ratio), scratch_runs, readout) or {}).get("n"):
         lines.append(f"  TraIL-Det has not been measured on protocol {protocol} yet: no gain of it is established.")
-    for extra in (null_pool_line(records, readout, ratio), chaos_line(records, readout, ratio)):
+    for extra in (null_pool_line(records, readout, ratio), car_pool_line(records, readout, ratio),
+                  chaos_line(records, readout, ratio)):
         if extra is not None:  # "- the null pool ...": the pooled comparison; "- chaos control ...": why it is pooled
             lines.append("  " + extra[2:])
     equal = equal_init_pairs(records, readout)
@@ -509,6 +510,22 @@ CAR_IOU = "Car 3D AP, mean over IoU 0.5–0.8"  # the endpoint that separates th
 
 def car_iou_value(record: Dict, weights: str) -> Optional[float]:
     return endpoint_value(record, weights, CAR_IOU)
+
+
+def car_pool_line(records: Sequence[Dict], weights: str, ratio: float = 0.2) -> Optional[str]:
+    """`null_pool_line`'s comparisons on Car AP over IoU 0.5–0.8 (`CAR_IOU`), where the null pool spreads least."""
+    null = [r for init in NULL_INITS for r in select(records, init, ratio)]
+    against = []
+    for init in INITS:
+        if init in NULL_INITS:
+            continue
+        diff = pooled_runs(select(records, init, ratio), null, weights, car_iou_value)
+        if diff is not None:
+            against.append(f"{LABELS[init]} {stats.format_welch(diff)}")
+    if not against:
+        return None
+    return (f"- on {CAR_IOU} ({ratio:.0%}, {WEIGHT_LABELS[weights]}), the endpoint whose null pool spreads least, "
+            f"against the null pool: " + "; ".join(against) + ".")
 
 
 def readme_rows(store: ResultStore, protocol: str = "v2", ratio: float = 0.2) -> List[str]:
