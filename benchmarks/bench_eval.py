@@ -13,12 +13,17 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
+from pathlib import Path
 from typing import Dict, List, Tuple
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # run from a checkout without `pip install -e .`
+    sys.path.insert(0, str(REPO))
 KITTI_CLASSES = ["Car", "Pedestrian", "Cyclist", "Van", "Person_sitting", "Truck"]
 KITTI_CLASS_P = [0.62, 0.18, 0.07, 0.07, 0.02, 0.04]
 KITTI_DIMS = {"Car": (3.9, 1.55, 1.6), "Pedestrian": (0.8, 1.75, 0.65), "Cyclist": (1.75, 1.7, 0.6),

@@ -35,6 +35,8 @@ import torch
 import torch.nn as nn
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+if str(REPO_ROOT) not in sys.path:  # run from a checkout without `pip install -e .`
+    sys.path.insert(0, str(REPO_ROOT))
 SENSOR_HEIGHT = 1.73
 CAR_SIZE = np.array([3.9, 1.6, 1.56])
 
