@@ -172,6 +172,8 @@ def test_smoke_campaign_end_to_end_and_resume(tmp_path, capsys):
         assert record["metrics"]["final"]["bootstrap"]["replicates"] == 2
         curves = record["metrics"]["final_pbn"]["ap_by_iou"]  # every evaluation scored at each IoU threshold
         assert len(curves["3d"]["Car"]) == len(curves["thresholds"]) == 19
+        errors = record["metrics"]["final_pbn"]["car_errors"]  # and where its Car boxes go wrong
+        assert errors["gt_cars"] > 0 and 0.0 <= errors["recall_0.5"] <= 1.0
         assert "<work>" in record["command"] and str(work) not in record["command"]
         assert "OPTIMIZATION.EMA_DECAY 0.99" in record["command"]
         assert record["code_version"] == runner.code_version()  # the commit the run trained with
@@ -527,6 +529,59 @@ def test_null_pool_endpoint_table_pools_the_equal_inits_per_endpoint(tmp_path):
     # pool 60, 70, 64, 66: mean 65, std 4.163; 2 SE of 5 runs against 4: 2 * 4.163 * sqrt(1/4 + 1/5) = 5.59
     assert row.startswith("| Car 3D AP @0.7 | 65.00 ± 4.16 (n=4) | ±5.59 | +11.00 ± ")
     assert row.endswith("(2 vs 4 runs) | -4.00 (n=1) |")  # one TraIL-Det run: its distance from the pool's mean
+
+
+def test_car_errors_measure_centre_size_heading_and_recall_of_the_boxes_on_cars(tmp_path):
+    """`endpoints.car_errors` on crafted predictions: three cars found 0.6 m off (two of them 10 % larger, one facing
+    backwards), a fourth missed, a Pedestrian left out."""
+    from benchmarks.campaign import endpoints
+    from pcdet_trail.utils.common_utils import atomic_pickle_dump as dump_pickle
+
+    gt = np.array([[10.0, 0.0, -1.0, 4.0, 1.8, 1.5, 0.0], [20.0, 5.0, -1.0, 4.0, 1.8, 1.5, 0.5],
+                   [30.0, -5.0, -1.0, 4.0, 1.8, 1.5, 1.0], [40.0, 0.0, -1.0, 4.0, 1.8, 1.5, 0.0]])
+    pred = gt[:3].copy()
+    pred[:, 0] += 0.6 * np.cos(pred[:, 6])  # 60 cm along each car's length
+    pred[:, 1] += 0.6 * np.sin(pred[:, 6])
+    pred[[0, 2], 3:6] *= 1.1  # 10 % larger: IoU 0.63
+    pred[1, 6] += np.pi  # facing backwards, IoU untouched (0.74)
+    infos = [{"point_cloud": {"lidar_idx": "000000"},
+              "annos": {"name": np.array(["Car"] * 4 + ["Pedestrian"]),
+                        "gt_boxes_lidar": np.concatenate([gt, [[5.0, 5.0, -1.0, 0.8, 0.6, 1.7, 0.0]]])}}]
+    dets = [{"frame_id": "000000", "name": np.array(["Car"] * 4), "score": np.array([0.9, 0.8, 0.7, 0.05]),
+             "boxes_lidar": np.concatenate([pred, gt[3:]])}]  # the fourth car's box is below the score threshold
+    dump_pickle(infos, tmp_path / "kitti_infos_val.pkl")
+    dump_pickle(dets, tmp_path / "result.pkl")
+    m = {"car_errors": endpoints.car_errors(tmp_path / "result.pkl", tmp_path)}
+    assert m["car_errors"]["gt_cars"] == 4 and m["car_errors"]["matched"] == 3
+
+    def err(name):
+        return endpoints.CAR_ERRORS[name](m)
+    assert err("Car recall @ IoU 0.5 (%)") == pytest.approx(75.0)
+    assert err("Car recall @ IoU 0.7 (%)") == pytest.approx(25.0)  # only the backwards box keeps IoU >= 0.7
+    assert err("Car centre error (cm, median of matches)") == pytest.approx(60.0, abs=1e-3)
+    assert err("Car size error (% of the size, median)") == pytest.approx(10.0, abs=1e-3)
+    assert err("Car heading error (deg, median)") == pytest.approx(0.0, abs=1e-3)
+    assert err("Car boxes facing backwards (%)") == pytest.approx(100.0 / 3, abs=1e-3)
+    assert endpoints.CAR_ERRORS["Car recall @ IoU 0.5 (%)"]({"mAP_3d_R40": 1.0}) is None  # no breakdown: no value
+
+
+def test_car_error_table_gives_each_init_against_the_null_pool(tmp_path):
+    store = ResultStore(tmp_path)
+    centre = {("scratch", 0): 0.20, ("scratch", 1): 0.24, ("random_reseed", 0): 0.22, ("supervised", 0): 0.15,
+              ("supervised", 1): 0.17, ("trail", 0): 0.30}
+    for (init, k), err in centre.items():
+        spec = RunSpec("v2", init, 0.2, k, k)
+        record = _record(spec, 50.0, 50.0)
+        record["metrics"]["final_pbn"]["car_errors"] = {
+            "gt_cars": 100, "recall_0.5": 0.9, "recall_0.7": 0.6, "matched": 90, "centre_err_m": err,
+            "size_rel_err": 0.05, "heading_err_deg": 2.0, "flipped_share": 0.01}
+        store.write(spec, record)
+    text = report.build(store, "v2")
+    assert "Where the Car boxes go wrong, against the null pool (20% labels" in text
+    row = next(line for line in text.splitlines() if line.startswith("| Car centre error (cm, median of matches) |"))
+    # pool 20, 24, 22 cm: mean 22, std 2; the positive control -6, one TraIL-Det run +8
+    assert row.startswith("| Car centre error (cm, median of matches) | 22.00 ± 2.00 (n=3) |")
+    assert "-6.00 ± " in row and row.endswith("| +8.00 (n=1) |")
 
 
 def test_scratch_jitter_is_scratchs_own_backbone_nudged_by_rounding_size(tmp_path, monkeypatch):

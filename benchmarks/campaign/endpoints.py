@@ -84,9 +84,40 @@ ENDPOINTS: Dict[str, Callable[[Dict], Optional[float]]] = {
 }
 
 
+# where a run's Car boxes go wrong (`car_errors`, benchmarks/car_error_breakdown.py): diagnostics read beside the
+# endpoints, not candidates for the comparison (lower is better for the errors)
+CAR_ERRORS: Dict[str, Callable[[Dict], Optional[float]]] = {
+    "Car recall @ IoU 0.5 (%)": lambda m: _car_error(m, "recall_0.5", 100.0),
+    "Car recall @ IoU 0.7 (%)": lambda m: _car_error(m, "recall_0.7", 100.0),
+    "Car centre error (cm, median of matches)": lambda m: _car_error(m, "centre_err_m", 100.0),
+    "Car size error (% of the size, median)": lambda m: _car_error(m, "size_rel_err", 100.0),
+    "Car heading error (deg, median)": lambda m: _car_error(m, "heading_err_deg", 1.0),
+    "Car boxes facing backwards (%)": lambda m: _car_error(m, "flipped_share", 100.0),
+}
+
+
+def _car_error(metrics: Dict, key: str, scale: float) -> Optional[float]:
+    value = metrics.get("car_errors", {}).get(key)
+    return None if value is None or value != value else float(value) * scale  # NaN (no matched car): no value
+
+
+def car_errors(result_pkl: Path, data_root: Path, score_thresh: float = 0.1) -> Dict:
+    """`car_error_breakdown.breakdown` of one evaluation's `result.pkl` against the val infos of `data_root`:
+    recall at IoU 0.5 / 0.7 and the centre, size and heading errors of the boxes placed on cars."""
+    from benchmarks.car_error_breakdown import breakdown
+    from pcdet_trail.utils.pickle_io import load_pickle
+
+    det_annos = load_pickle(Path(result_pkl), list)
+    infos = load_pickle(Path(data_root) / "kitti_infos_val.pkl", list)
+    out = breakdown(det_annos, infos, score_thresh)
+    return {k: (round(v, 5) if isinstance(v, float) else v) for k, v in out.items()}
+
+
 def endpoint_value(record: Dict, weights: str, endpoint: str) -> Optional[float]:
     metrics = record["metrics"].get(weights)
-    return None if metrics is None else ENDPOINTS[endpoint](metrics)
+    if metrics is None:
+        return None
+    return (ENDPOINTS.get(endpoint) or CAR_ERRORS[endpoint])(metrics)
 
 
 def _rms(p: Optional[Dict]) -> Optional[float]:
@@ -135,7 +166,8 @@ def endpoint_table(records: Sequence[Dict], weights: str, ratio: float) -> List[
             "gain | gain / noise |", f"|---|---:|---|---:|{chaos_head[1]}---|---:|---:|"] + rows + [""]
 
 
-def null_pool_endpoint_table(records: Sequence[Dict], weights: str, ratio: float, per_init: int = 5) -> List[str]:
+def null_pool_endpoint_table(records: Sequence[Dict], weights: str, ratio: float, per_init: int = 5,
+                             endpoints: Optional[Sequence[str]] = None, title: Optional[str] = None) -> List[str]:
     """The unpaired design per endpoint: the null pool (every run of an init that must equal scratch, on the machine
     of most positive-control runs) as mean ± std, each other init against it (Welch), and what `per_init` runs of
     an init against this pool would resolve (2 SE, if the init spreads like the pool). Under chaos this, not the
@@ -154,7 +186,7 @@ def null_pool_endpoint_table(records: Sequence[Dict], weights: str, ratio: float
     null = [r for init in report.NULL_INITS for r in report.select(here, init, ratio)]
     others = [i for i in INITS if i not in report.NULL_INITS and report.select(here, i, ratio)]
     rows = []
-    for name in ENDPOINTS:
+    for name in (ENDPOINTS if endpoints is None else endpoints):
         pool = [v for v in (endpoint_value(r, weights, name) for r in null) if v is not None]
         if len(pool) < 2:
             continue
@@ -172,7 +204,20 @@ def null_pool_endpoint_table(records: Sequence[Dict], weights: str, ratio: float
     if not rows:
         return []
     head = " | ".join(f"{report.LABELS.get(i, i)} − pool" for i in others)
-    return [f"Each endpoint against the null pool ({ratio:.0%} labels, {report.WEIGHT_LABELS[weights]}, {where}: "
-            f"scratch, its 1e-6 nudge and re-seeded backbones pooled; unpaired, Welch; \"resolves\" = 2 SE of "
-            f"{per_init} runs of one init against this pool):", "",
+    return [f"{title or 'Each endpoint against the null pool'} ({ratio:.0%} labels, {report.WEIGHT_LABELS[weights]}, "
+            f"{where}: scratch, its 1e-6 nudge and re-seeded backbones pooled; unpaired, Welch; \"resolves\" = 2 SE "
+            f"of {per_init} runs of one init against this pool):", "",
             f"| endpoint | null pool | resolves | {head} |", "|---|---:|---:|" + "---|" * len(others)] + rows + [""]
+
+
+def car_error_table(records: Sequence[Dict], weights: str, ratio: float) -> List[str]:
+    """Where each init's Car boxes go wrong, against the null pool (`CAR_ERRORS`; runs whose predictions were here
+    when they finished or at a `posthoc` pass): a lower Car AP at strict IoU is a centre, size or heading error, or
+    cars not found at all."""
+    table = null_pool_endpoint_table(records, weights, ratio, endpoints=tuple(CAR_ERRORS),
+                                     title="Where the Car boxes go wrong, against the null pool")
+    if not table:
+        return []
+    return table[:1] + ["", "(Each ground-truth Car of the val half matched to its Car prediction of highest 3D IoU with "
+                            "score >= 0.1; the errors are medians over the matches at IoU >= 0.5: "
+                            "`benchmarks/car_error_breakdown.py`.)"] + table[1:]

@@ -2,7 +2,9 @@
 BatchNorm statistics (`final_pbn`, `ema_pbn`), the mean of the last K checkpoints' evaluations (`last<K>`), the val-
 frame bootstrap of each evaluation, the val-frame bootstrap of each paired difference to scratch (both runs scored
 on the same resampled frames, `bootstrap_vs_scratch`), and (always) the training loss at the end
-(`train_loss_end`) and each evaluation's AP per class at every IoU threshold (`ap_by_iou`, `endpoints.py`). Each rewrites the run's result file (the record gains keys; nothing it held changes).
+(`train_loss_end`), each evaluation's AP per class at every IoU threshold (`ap_by_iou`, `endpoints.py`) and where
+its Car boxes go wrong (`car_errors`). Each rewrites the run's result file (the record gains keys; nothing it held
+changes).
 
     python -m benchmarks.campaign posthoc --protocol v2 --precise_bn --last_k 3 --bootstrap 50 [--commit]
     python -m benchmarks.campaign posthoc --protocol v2_s800 --paired_bootstrap 100 [--commit]
@@ -120,6 +122,7 @@ def posthoc(runner: Runner, specs: List[RunSpec], last_k: int, bootstrap: int, o
             continue
         did = add_train_loss_end(runner, spec, record)
         did = runner.add_ap_by_iou(spec, record["metrics"]) or did
+        did = runner.add_car_errors(spec, record["metrics"]) or did
         did = (add_precise_bn(runner, spec, record) if precise_bn else False) or did
         did = (add_last_k(runner, spec, record, last_k) if last_k > 1 else False) or did
         did = (add_bootstrap(runner, spec, record, bootstrap) if bootstrap else False) or did

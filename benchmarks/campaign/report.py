@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 from benchmarks.campaign import stats
-from benchmarks.campaign.endpoints import endpoint_table, endpoint_value, null_pool_endpoint_table
+from benchmarks.campaign.endpoints import car_error_table, endpoint_table, endpoint_value, null_pool_endpoint_table
 from benchmarks.campaign.plan import INITS
 from benchmarks.campaign.protocols import PRECISION_SIBLING, PROTOCOLS, SCHEDULE_FAMILY
 from benchmarks.campaign.store import REPO, ResultStore
@@ -430,6 +430,7 @@ def build(store: ResultStore, protocol: str) -> str:
     for ratio in sorted({r["ratio"] for r in records}):
         md += endpoint_table(records, readout_of(protocol), ratio)
         md += null_pool_endpoint_table(records, readout_of(protocol), ratio)
+        md += car_error_table(records, readout_of(protocol), ratio)
     md += schedule_table(store, protocol)
     md += precision_table(store, protocol)
     md += fit_table(records, readout_of(protocol))

@@ -218,6 +218,7 @@ class Runner:
                         self.eval_dir(spec, weights) / "result.pkl",
                         self.data_for(self.protocol.sim_seed, self.protocol.kitti_frames), self.bootstrap)
         self.add_ap_by_iou(spec, metrics)
+        self.add_car_errors(spec, metrics)
         if "final" not in metrics:
             raise SystemExit(f"campaign: error: {spec.run_id}: no {self.eval_dir(spec, 'final')}/result.txt after "
                              f"training (see {self.run_dir(spec) / 'run.log'})")
@@ -249,6 +250,21 @@ class Runner:
                 continue
             m["ap_by_iou"] = ap_by_iou(pkl, self.data_for(self.protocol.sim_seed, self.protocol.kitti_frames))
             changed = True
+        return changed
+
+    def add_car_errors(self, spec: RunSpec, metrics: Dict) -> bool:
+        """metrics[w]['car_errors'] (`endpoints.car_errors`: where the Car boxes go wrong) for each evaluation whose
+        predictions are here and that lacks it; True when one was added."""
+        from benchmarks.campaign.endpoints import car_errors
+
+        changed = False
+        for weights, m in metrics.items():
+            if weights not in ("final", "ema", "final_pbn", "ema_pbn") or "car_errors" in m:
+                continue
+            pkl = self.eval_dir(spec, weights) / "result.pkl"
+            if pkl.is_file():
+                m["car_errors"] = car_errors(pkl, self.data_for(self.protocol.sim_seed, self.protocol.kitti_frames))
+                changed = True
         return changed
 
     def train_loss_end(self, spec: RunSpec) -> Optional[float]:
