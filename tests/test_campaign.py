@@ -251,8 +251,12 @@ def test_smoke_self_supervised_init_is_made_once_and_fingerprinted(tmp_path, mon
     assert card["pretraining"]["fingerprint"] == fingerprint and card["pretraining"]["steps"] == 4
     assert card["benchmark"]["per_seed"]["0"]["trail"] - card["benchmark"]["per_seed"]["0"]["scratch"] == \
         pytest.approx(2.0, abs=0.011)
-    assert card["benchmark"]["gain"] == "+2.00 (n=1)" and not card["benchmark"]["established"]
-    assert any("no gain is established" in line for line in card["summary"])
+    # against the null pool, unpaired (one run each: the distance of the means, no interval); paired beside it
+    assert card["benchmark"]["gain"] == "+2.00 (1 vs 1 runs, no interval)" and not card["benchmark"]["established"]
+    assert card["benchmark"]["paired_gain"] == "+2.00 (n=1)" and card["benchmark"]["runs"] == 1
+    assert card["benchmark"]["finetune"]["precision"] == get_protocol("smoke").precision
+    assert any(line.startswith("TraIL-Det − the null pool") and "no gain is established" in line
+               for line in card["summary"])
 
     real_sets = inits.pretrain_sets
     monkeypatch.setattr(inits, "pretrain_sets", lambda init: real_sets(init) + ["MODEL.TRAIL.DESCRIPTOR.K", "5"])

@@ -6,8 +6,9 @@ made it, its data and seeds, its linear probe and the protocol's figures for it,
         --out model_zoo/second_tiny_trail_sim_kitti.pth.xz
 
 The card's `benchmark` block is rebuilt from the committed result files (`benchmarks/results/<protocol>/`): the
-init's runs against scratch at the same seeds, paired on one machine only, with the 95 % interval. The quickstart
-prints the card's `summary` lines and the gain, or that none is established.
+init's runs against the null pool (scratch and the inits that must equal it, one machine), unpaired with the 95 %
+interval, and per seed beside scratch. The quickstart prints the card's `summary` lines and the gain, or that none
+is established.
 """
 from __future__ import annotations
 
@@ -34,36 +35,56 @@ def pretraining_checkpoint(maker: InitMaker, init: str) -> Path:
     return ckpts[-1]
 
 
+NULL_POOL = "the null pool (every run of scratch, its 1e-6 nudge and re-seeded random backbones)"
+
+
 def benchmark_block(store: ResultStore, protocol: Protocol, init: str, ratio: float = 0.2) -> Dict:
-    """Per seed (scratch, init, machine) at `ratio` and the paired gain with its 95 % interval, from the records."""
+    """The init's runs at `ratio` against the null pool, unpaired (Welch), on the official mAP and on Car AP over IoU
+    0.5-0.8: the comparison the campaign established (a run is one draw that any rounding re-draws, so pairing by
+    seed cancels nothing, BENCHMARKS.md); beside it the per-seed figures and their paired difference, from the
+    records."""
+    from benchmarks.campaign import stats
+
     records = store.records(protocol.name) if (store.root / protocol.name).is_dir() else []
     readout = report.readout_of(protocol.name)
     mine, scratch = report.select(records, init, ratio), report.select(records, "scratch", ratio)
+    null = [r for name in report.NULL_INITS for r in report.select(records, name, ratio)]
+    pooled = report.pooled_runs(mine, null, readout)
+    car = report.pooled_runs(mine, null, readout, report.car_iou_value)
     pairs = report.paired_runs(mine, scratch, readout)
     per_seed = {str(seed): {"scratch": round(report.value(theirs, readout), 2),
                             init: round(report.value(ours, readout), 2), "machine": report.machine(ours)}
                 for seed, (ours, theirs) in report.seed_pairs(mine, scratch, readout)[0].items()}
-    established = bool(pairs and pairs.get("ci95") and (pairs["ci95"][0] > 0 or pairs["ci95"][1] < 0))
+    if pooled is not None:
+        gain, ci95 = stats.format_welch(pooled), list(pooled["ci95"])
+    else:  # under two runs on either side: the distance of the means, without an interval
+        ours = [report.value(r, readout) for r in mine]
+        pool = [report.value(r, readout) for r in null]
+        gain = (f"{stats.mean(ours) - stats.mean(pool):+.2f} ({len(ours)} vs {len(pool)} runs, no interval)"
+                if ours and pool else "n/a")
+        ci95 = None
+    established = bool(ci95 and (ci95[0] > 0 or ci95[1] < 0))
     return {"where": f"BENCHMARKS.md, protocol {protocol.name}", "protocol": protocol.name,
             "protocol_summary": protocol.summary, "readout": report.WEIGHT_LABELS[readout],
             "finetune": {"frames": protocol.kitti_frames, "label_ratio": ratio, "batch": protocol.batch,
-                         "steps": protocol.finetune_iters},
-            "per_seed": per_seed, "gain": report.format_pair(pairs),
-            "ci95": list(pairs["ci95"]) if pairs and pairs.get("ci95") else None,
-            "established": established}
+                         "steps": protocol.finetune_iters, "precision": protocol.precision},
+            "against": NULL_POOL, "runs": len(mine), "gain": gain, "ci95": ci95, "established": established,
+            "gain_car_iou": stats.format_welch(car), "per_seed": per_seed,
+            "paired_gain": report.format_pair(pairs)}
 
 
 def gain_sentence(block: Dict, name: str = "TraIL-Det") -> str:
     """One line: the gain the benchmark has established for this entry, or that none is."""
-    head = f"{name} − scratch on protocol {block['protocol']} ({block['protocol_summary']}): {block['gain']}"
-    if not block["per_seed"]:
+    if not block.get("runs", block["per_seed"]):
         return f"{name} has not been measured on protocol {block['protocol']}: no gain of it is established."
+    head = (f"{name} − {block.get('against', 'scratch')} on protocol {block['protocol']} "
+            f"({block['protocol_summary']}): {block['gain']}")
     if block["established"]:
         if block["ci95"][0] > 0:
             return head + "; a gain is established (its 95 % interval excludes 0)."
         return head + "; a loss is established (its 95 % interval lies below 0)."
     if block["ci95"] is None:
-        return head + "; no gain is established (one seed gives no interval)."
+        return head + "; no gain is established (too few runs for an interval)."
     return head + "; no gain is established (its 95 % interval includes 0)."
 
 
@@ -91,7 +112,7 @@ def card_meta(protocol: Protocol, init: str, maker: InitMaker, ckpt: Path, store
     summary = [f"pre-trained without labels by the campaign's init maker ({PRETRAIN_CFGS[init]}, "
                f"{protocol.pretrain_iters} steps of {PRETRAIN_BATCH} scene over the {protocol.pretrain_frames // 2} "
                f"train frames of simulator seed {protocol.pretrain_seed}); the init behind protocol "
-               f"{protocol.name}'s `{init}` rows", gain_sentence(block)] + probe_lines(probe)
+               f"{protocol.name}'s `{init}` rows", gain_sentence(block, report.LABELS.get(init, init))] + probe_lines(probe)
     return {
         "made_by": [f"python -m benchmarks.campaign run --plan main --protocol {protocol.name} --inits {init} "
                     f"--ratios 0.2 --seeds ... --commit  (makes the init once, then fine-tunes)",

@@ -467,7 +467,7 @@ class Quickstart:
         if a.pretrain or not card_file.is_file():
             return []
         bench = json.loads(card_file.read_text()).get("benchmark")
-        if not bench or not bench.get("per_seed"):
+        if not bench or not (bench.get("runs") or bench.get("per_seed")):
             return []
         mine = {"frames": a.frames, "label_ratio": a.label_ratio, "batch": a.batch,
                 "steps": _train_iters(self.n_labelled, a.batch, self.finetune_epochs),
@@ -477,14 +477,16 @@ class Quickstart:
         verdict = ""
         if "established" in bench:
             if bench.get("ci95") is None:
-                verdict = "; no gain is established (one seed gives no interval)"
+                verdict = "; no gain is established (too few runs for an interval)"
             elif bench["established"] and bench["ci95"][0] > 0:
                 verdict = "; a gain is established (its 95 % interval excludes 0)"
             else:
                 verdict = "; a loss is established (its 95 % interval lies below 0)" \
                     if bench["established"] else "; no gain is established (its 95 % interval includes 0)"
-        lines = [f"The benchmark ({bench['where']}) fine-tuned this backbone on seeds {', '.join(bench['per_seed'])}: "
-                 f"TraIL-Det - scratch {bench['gain']}{verdict}."]
+        runs_text = (f"{bench['runs']} times" if "runs" in bench  # cards before 2026-12-25 11:00: paired by seed
+                     else f"on seeds {', '.join(bench['per_seed'])}")
+        lines = [f"The benchmark ({bench['where']}) fine-tuned this backbone {runs_text}: "
+                 f"TraIL-Det - {bench.get('against', 'scratch')} {bench['gain']}{verdict}."]
         if not same:
             f = theirs
             lines.append(f"(Its fine-tunings: {f['frames']} frames, {f['label_ratio']:.0%} labelled, {f['steps']} "

@@ -247,6 +247,11 @@ def test_the_benchmarks_figures_are_printed_only_for_the_cards_settings(tmp_path
     (tmp_path / "zoo.json").write_text(json.dumps(card))
     assert "a gain is established" in Quickstart(parse_args(fp32)).benchmark_lines()[0]
     assert Quickstart(parse_args(["--out", str(tmp_path), "--pretrain"])).benchmark_lines() == []
+    card["benchmark"].update(runs=5, against="the null pool (scratch-equal runs)", established=False, ci95=[-2.0, 1.0])
+    (tmp_path / "zoo.json").write_text(json.dumps(card))  # a card of the unpaired design: the init's runs, the pool
+    line = Quickstart(parse_args(fp32)).benchmark_lines()[0]
+    assert "fine-tuned this backbone 5 times: TraIL-Det - the null pool (scratch-equal runs) -1.00" in line
+    assert "no gain is established (its 95 % interval includes 0)" in line
 
 
 def test_the_pretraining_here_is_the_zoo_entrys_command(tmp_path):
