@@ -62,6 +62,18 @@ def _record(spec: RunSpec, final: float, ema: float, cpu: str = "cpu A", flags=N
             **({"cpu_flags": flags} if flags is not None else {})}
 
 
+def test_run_logged_measures_the_commands_own_cpu_time_and_peak_memory(tmp_path):
+    """The cost of one child (`os.wait4`): its CPU seconds and peak resident memory, not the driver's."""
+    cmd = [sys.executable, "-c", "import time; b = bytearray(300 << 20); t = time.process_time()\n"
+           "while time.process_time() - t < 0.3: pass"]
+    cost = {}
+    runner.run_logged(cmd, tmp_path / "log.txt", 1, cost)
+    assert cost["max_rss_mb"] > 300 and cost["cpu_s"] >= 0.3 and cost["wall_s"] >= cost["cpu_s"] - 0.05
+    assert cost["threads"] == 1
+    with pytest.raises(SystemExit, match="command failed \\(exit 3\\)"):
+        runner.run_logged([sys.executable, "-c", "raise SystemExit(3)"], tmp_path / "log.txt", 1, {})
+
+
 def test_store_round_trip_and_clear_errors(tmp_path):
     store = ResultStore(tmp_path)
     spec = RunSpec("v2", "scratch", 0.2, 0, 1)
@@ -233,6 +245,9 @@ def test_smoke_self_supervised_init_is_made_once_and_fingerprinted(tmp_path, mon
     state = torch.load(made[0] / "backbone.pth", map_location="cpu", weights_only=False)["model_state"]
     assert {k.split(".")[0] for k in state} == {"backbone_3d", "backbone_2d"}
     assert "TrailPretrain" in (made[0] / "run.log").read_text()  # the self-supervised detector was trained
+    cost = json.loads((made[0] / inits.COST_FILE).read_text())  # what the pre-training cost, in the same run
+    assert cost["cpu_s"] > 0 and cost["max_rss_mb"] > 100 and cost["threads"] == 1 and not cost["resumed"]
+    assert record["init_cost"] == cost
     # ProposalContrast's variant of the same cfg is another pre-training
     maker = inits.InitMaker(work, get_protocol("smoke"), lambda s, f: work, lambda *a: 0.0)
     assert maker.fingerprint("proposalcontrast") != fingerprint and maker.fingerprint("scratch") is None

@@ -30,6 +30,7 @@
 """
 from __future__ import annotations
 
+import json
 import math
 import threading
 from pathlib import Path
@@ -37,6 +38,8 @@ from typing import Callable, Dict, List, Optional
 
 from benchmarks.campaign.plan import RunSpec
 from benchmarks.campaign.protocols import Protocol
+
+COST_FILE = "cost.json"  # beside an init's checkpoints: what its training cost (`runner.run_logged`)
 
 TRANSFERRED_MODULES = ("backbone_3d", "backbone_2d")
 RESEED_OFFSET = 1000
@@ -185,6 +188,19 @@ class InitMaker:
         return write_backbone(ckpt["model_state"], backbone, {"epoch": ckpt.get("epoch"), "it": ckpt.get("it")},
                               modules)
 
+    def cost(self, init: str) -> Optional[Dict]:
+        """What making `init` cost (`COST_FILE`: wall and CPU seconds, peak memory of its training, the machine), or
+        None for inits that train nothing or whose training was not measured (made before 2026-12-25)."""
+        init = PARTIAL_INITS.get(init, (init,))[0]
+        if init in PRETRAINED_INITS:
+            where = self.pretrained_dir(init)
+        elif init == "supervised":
+            where = self.supervised_dir()
+        else:
+            return None
+        path = where / COST_FILE
+        return json.loads(path.read_text()) if path.is_file() else None
+
     def supervised_dir(self) -> Path:
         p = self.protocol
         return self.work / "inits" / f"supervised_s{p.pretrain_seed}_{p.pretrain_frames}_i{p.pretrain_iters}"
@@ -205,7 +221,14 @@ class InitMaker:
                        key=lambda p: int(p.stem.rsplit("_", 1)[1]))
         epochs = int(args[args.index("--epochs") + 1])
         if not ckpts or not ckpts[-1].stem.endswith(f"_{epochs}"):
-            self.train(0, args, out_dir / "run.log")
+            cost: Dict = {}
+            self.train(0, args, out_dir / "run.log", cost)
+            if cost:  # a training resumed from a checkpoint of another process measures only its own part
+                from benchmarks.campaign.runner import machine_facts
+                from pcdet_trail.utils.common_utils import atomic_write_bytes
+
+                cost.update(resumed=bool(ckpts), **machine_facts())
+                atomic_write_bytes(out_dir / COST_FILE, json.dumps(cost, indent=1).encode())
             ckpts = [out_dir / "ckpt" / f"checkpoint_epoch_{epochs}.pth"]
         ckpt = load_checkpoint(ckpts[-1])
         return write_backbone(ckpt["model_state"], backbone, {"epoch": ckpt.get("epoch"), "it": ckpt.get("it")})

@@ -34,19 +34,32 @@ def cmd_text(cmd: Sequence) -> str:
     return " ".join(shlex.quote(str(c)) for c in cmd)
 
 
-def run_logged(cmd: Sequence, log_file: Path, threads: int) -> float:
-    """Run `cmd` in the repo root at `threads` threads, output appended to `log_file`; seconds taken."""
+def run_logged(cmd: Sequence, log_file: Path, threads: int, cost: Optional[Dict] = None) -> float:
+    """Run `cmd` in the repo root at `threads` threads, output appended to `log_file`; seconds taken. `cost`, when
+    given, receives what the command itself used (`wall_s`, `cpu_s` = user + system, `max_rss_mb` = its peak
+    resident memory), read from the kernel's accounting of that one child (`os.wait4`)."""
     log_file.parent.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), TQDM_DISABLE="1")
     t0 = time.time()
     with open(log_file, "a") as log:
         log.write(f"\n$ OMP_NUM_THREADS={threads} {cmd_text(cmd)}\n")
         log.flush()
-        proc = subprocess.run([str(c) for c in cmd], cwd=str(REPO), stdout=log, stderr=subprocess.STDOUT, env=env)
+        proc = subprocess.Popen([str(c) for c in cmd], cwd=str(REPO), stdout=log, stderr=subprocess.STDOUT, env=env)
+        try:
+            _, status, usage = os.wait4(proc.pid, 0)
+        except BaseException:
+            proc.kill()
+            proc.wait()
+            raise
+        proc.returncode = os.waitstatus_to_exitcode(status)
+    wall = time.time() - t0
     if proc.returncode != 0:
         tail = "\n".join(log_file.read_text(errors="replace").splitlines()[-12:])
         raise SystemExit(f"campaign: error: command failed (exit {proc.returncode}): {cmd_text(cmd)}\n{tail}")
-    return time.time() - t0
+    if cost is not None:  # ru_maxrss is in KiB on Linux
+        cost.update(wall_s=round(wall, 1), cpu_s=round(usage.ru_utime + usage.ru_stime, 1),
+                    max_rss_mb=round(usage.ru_maxrss / 1024.0, 1), threads=threads)
+    return wall
 
 
 def machine_facts() -> Dict:
@@ -113,8 +126,8 @@ class Runner:
                         "--frames", frames, "--seed", seed, "--create_infos", "--workers", 1],
                        self.work / "logs" / f"simulate_{root.name}.log", self.threads)
 
-    def seeded_train(self, seed: int, train_args: List[str], log: Path) -> float:
-        return run_logged([sys.executable, *SEEDED_TRAIN, seed, "--", *train_args], log, self.threads)
+    def seeded_train(self, seed: int, train_args: List[str], log: Path, cost: Optional[Dict] = None) -> float:
+        return run_logged([sys.executable, *SEEDED_TRAIN, seed, "--", *train_args], log, self.threads, cost)
 
     # -- one fine-tuning
     def run_dir(self, spec: RunSpec) -> Path:
@@ -230,6 +243,7 @@ class Runner:
                 "init_checkpoint": None if init is None else {"file": _portable(str(init), self.work),
                                                               "sha256": _sha256(init)},
                 "init_fingerprint": self.inits.fingerprint(spec.init),
+                **({"init_cost": self.inits.cost(spec.init)} if self.inits.cost(spec.init) else {}),
                 "labelled_frames": self.protocol.labelled_frames(spec.ratio), "metrics": metrics,
                 **({"train_loss_end": fit} if fit is not None else {}),
                 "command": cmd_text(command), "threads": self.threads,
