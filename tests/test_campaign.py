@@ -113,6 +113,8 @@ def test_report_from_result_files(tmp_path):
         record = _record(spec, v - 1.0, v)
         if init == "random_reseed" and sub < 2:  # posthoc --paired_bootstrap on two of the three pairs
             record["metrics"]["final_pbn"]["bootstrap_vs_scratch"] = {"replicates": 10, "std": 0.3 + 0.2 * sub}
+        if init == "supervised":  # one init made once: every run carries the same cost
+            record["init_cost"] = {"wall_s": 160.0, "cpu_s": 150.0, "max_rss_mb": 901.2, "threads": 1}
         store.write(spec, record)
     text = report.build(store, "v2")
     # the val frames' part of the paired std: root mean square of 0.3 and 0.5, 0.17 / 0.577^2 = 51 %
@@ -137,8 +139,12 @@ def test_report_from_result_files(tmp_path):
     # supervised - scratch = +10 on average; the negative control recovers 1/6 / 10 of it
     sup = next(line for line in text.splitlines() if line.startswith("| Positive control"))
     assert "+10.00" in sup and "| 100 % |" in sup
+    assert sup.endswith("| 2.5 CPU-min, 901 MB peak (1 thread) |")  # the pre-training cost, in the same table
+    assert report.init_cost_cell([{"init_cost": {"cpu_s": 60.0, "max_rss_mb": 10.0, "threads": 1,
+                                                 "resumed": True}}]) == "1.0 CPU-min, 10 MB peak " \
+                                                                       "(1 thread, resumed: its last part only)"
     neg = next(line for line in text.splitlines() if line.startswith("| Negative control"))
-    assert "| 2 % |" in neg
+    assert "| 2 % |" in neg and neg.endswith("| — |")  # a random init costs nothing to make
     assert "against the schedule" not in text  # one schedule length only so far
     for seed, v in ((0, 8.0), (1, 9.0)):
         spec = RunSpec("v2_s200", "scratch", 0.2, seed, seed)
@@ -146,10 +152,17 @@ def test_report_from_result_files(tmp_path):
     schedule = report.build(store, "v2").split("against the schedule")[1]
     assert "| 200 | 8.50 | 0.71 | 2 (seeds 0, 1) |" in schedule and "| 400 | 11.33 |" in schedule
     readme = tmp_path / "README.md"
-    readme.write_text(f"# x\n| h |\n|---|\n{report.README_BEGIN}\n| stale |\n{report.README_END}\nafter\n")
+    readme.write_text(f"# x\n| h |\n|---|\n{report.README_BEGIN}\n| stale |\n{report.README_END}\nafter\n"
+                      f"{report.METHODS_BEGIN}\n| old method |\n{report.METHODS_END}\n")
     assert report.update_readme(readme, store, "v2")
     body = readme.read_text()
-    assert "| stale |" not in body and body.endswith("after\n") and body.startswith("# x\n")
+    assert "| stale |" not in body and "| old method |" not in body and body.startswith("# x\n")
+    methods = body.split(report.METHODS_BEGIN)[1].split(report.METHODS_END)[0].strip().splitlines()
+    assert len(methods) == len(report.METHODS)  # every method has its row, measured or not
+    sup_method = next(line for line in methods if line.startswith("| Positive control"))
+    assert "| 21.33 ± 1.53 |" in sup_method and sup_method.endswith("| 3 | 2.5 CPU-min, 901 MB peak (1 thread) |")
+    trail_method = next(line for line in methods if line.startswith("| TraIL-Det |"))
+    assert "| not run yet |" in trail_method and "`cfgs/trail_models/second_tiny_kitti.yaml`" in trail_method
     assert "| Positive control: backbone trained with labels | 21.33 ± 1.53 | +10.00 ± " in body
     sup_row = next(line for line in body.splitlines() if line.startswith("| Positive control"))
     assert sup_row.endswith(" runs) | — | 3 |")  # unpaired to the null pool, on Car AP over IoU (no curves), N

@@ -190,8 +190,8 @@ def init_table(records: Sequence[Dict], ratio: float, readout: str) -> List[str]
     shown = present(records)
     md = [f"| init ({ratio:.0%} labels) | " + " | ".join(f"mAP, {WEIGHT_LABELS[w]}" for w in shown)
           + f" | − scratch ({WEIGHT_LABELS[readout]}), paired by seed | share of the positive control's gain "
-          "| − scratch pool (its machine's scratch runs, unpaired, Welch) |",
-          "|---|" + "---:|" * len(shown) + "---|---:|---|"]
+          "| − scratch pool (its machine's scratch runs, unpaired, Welch) | pre-training cost |",
+          "|---|" + "---:|" * len(shown) + "---|---:|---|---|"]
     scratch = select(records, "scratch", ratio)
     positive = paired_runs(select(records, "supervised", ratio), scratch, readout)
     for init in inits:
@@ -208,8 +208,23 @@ def init_table(records: Sequence[Dict], ratio: float, readout: str) -> List[str]
         pooled = "—" if init == "scratch" else stats.format_welch(pooled_runs(select(records, init, ratio), scratch,
                                                                                readout))
         md.append(f"| {LABELS.get(init, init)} | " + " | ".join(cells) + " | "
-                  + ("—" if init == "scratch" else format_pair(diff)) + f" | {share} | {pooled} |")
+                  + ("—" if init == "scratch" else format_pair(diff)) + f" | {share} | {pooled} | "
+                  + f"{init_cost_cell(runs)} |")
     return md
+
+
+def init_cost_cell(runs: Sequence[Dict]) -> str:
+    """What the runs' init cost to make (`init_cost`, measured around its training command): CPU-minutes, peak
+    resident memory, threads; several figures when the init was made more than once (on other machines)."""
+    costs = {(c["cpu_s"], c["max_rss_mb"], c["threads"], c.get("cpu", "")): c for c in
+             (r.get("init_cost") for r in runs) if c and "cpu_s" in c}
+    if not costs:
+        return "—"
+    cells = []
+    for c in costs.values():
+        resumed = ", resumed: its last part only" if c.get("resumed") else ""
+        cells.append(f"{c['cpu_s'] / 60:.1f} CPU-min, {c['max_rss_mb']:.0f} MB peak ({c['threads']} thread{resumed})")
+    return "; ".join(cells)
 
 
 def paired_val_bootstrap_std(records: Sequence[Dict], init: str, weights: str) -> Tuple[Optional[float], int]:
@@ -553,6 +568,49 @@ def readme_rows(store: ResultStore, protocol: str = "v2", ratio: float = 0.2) ->
     return rows
 
 
+METHODS_BEGIN, METHODS_END = "<!-- campaign-methods-rows -->", "<!-- /campaign-methods-rows -->"
+# the README's methods table: init -> (what its pretext asks of the backbone, the cfg that trains it)
+METHODS = {
+    "supervised": ("3D boxes of labelled frames (the reference: what a pretext could reach)",
+                   "cfgs/kitti_models/second_tiny.yaml"),
+    "trail": ("match each proposal to its partner in a second view (IPD) and share prototypes (ICS), from backbone "
+              "features and the rotation-invariant TraIL descriptor", "cfgs/trail_models/second_tiny_kitti.yaml"),
+    "proposalcontrast": ("the same IPD + ICS matching, from backbone features through ProposalContrast's "
+                         "vector-attention encoder, no TraIL descriptor",
+                         "cfgs/trail_models/second_tiny_kitti.yaml with DESCRIPTOR.ENABLED False, ENCODER "
+                         "proposalcontrast"),
+    "pointcontrast": ("hardest-contrastive loss on the voxel features of matched points of two views",
+                      "cfgs/peer_models/second_tiny_pointcontrast_kitti.yaml"),
+    "depthcontrast": ("MoCo instance contrast of two cuboid-cropped views' pooled scene features",
+                      "cfgs/peer_models/second_tiny_depthcontrast_kitti.yaml"),
+    "occupancy_mae": ("mask voxels (more near the sensor) and predict occupancy through a light 3D decoder (BCE)",
+                      "cfgs/peer_models/second_tiny_occupancy_mae_kitti.yaml"),
+}
+
+
+def methods_rows(store: ResultStore, protocol: str, ratio: float = 0.2) -> List[str]:
+    """The README's methods table: each pre-training method, its pretext, its cfg, and what the protocol measured
+    for it (mean, − the null pool on mAP and on Car AP over IoU 0.5–0.8, runs, pre-training cost), or "not run
+    yet"."""
+    records = store.records(protocol) if (store.root / protocol).is_dir() else []
+    readout = readout_of(protocol)
+    null = [r for init in NULL_INITS for r in select(records, init, ratio)]
+    rows = []
+    for init, (pretext, cfg) in METHODS.items():
+        runs = select(records, init, ratio)
+        vals = [v for v in (value(r, readout) for r in runs) if v is not None]
+        if not vals:
+            rows.append(f"| {LABELS[init]} | {pretext} | `{cfg}` | not run yet | — | — | 0 | — |")
+            continue
+        level = f"{stats.mean(vals):.2f}" + (f" ± {stats.std(vals):.2f}" if len(vals) > 1 else "")
+        pooled = pooled_runs(runs, null, readout)
+        car = pooled_runs(runs, null, readout, car_iou_value)
+        rows.append(f"| {LABELS[init]} | {pretext} | `{cfg}` | {level} | "
+                    f"{stats.format_welch(pooled) if pooled else '—'} | {stats.format_welch(car) if car else '—'} | "
+                    f"{len(vals)} | {init_cost_cell(runs)} |")
+    return rows
+
+
 REPORT_BEGIN, REPORT_END = "<!-- campaign-v2-report -->", "<!-- /campaign-v2-report -->"
 
 
@@ -568,8 +626,12 @@ def replace_between(path: Path, begin: str, end: str, lines: Sequence[str]) -> b
 
 
 def update_readme(readme: Path, store: ResultStore, protocol: str = "v2") -> bool:
-    """Replace the rows between the README's campaign markers; False when the markers are absent."""
-    return replace_between(readme, README_BEGIN, README_END, readme_rows(store, protocol))
+    """Replace the rows between the README's campaign markers (and its methods table's, where present); False when
+    the results markers are absent."""
+    if not replace_between(readme, README_BEGIN, README_END, readme_rows(store, protocol)):
+        return False
+    replace_between(readme, METHODS_BEGIN, METHODS_END, methods_rows(store, protocol))
+    return True
 
 
 def report_markers(protocol: str):
