@@ -277,6 +277,7 @@ def test_smoke_self_supervised_init_is_made_once_and_fingerprinted(tmp_path, mon
                           weights_only=False)["model_state"]
     assert set(exported) == set(state) and all(torch.equal(exported[k], state[k]) for k in state)
     assert card["pretraining"]["fingerprint"] == fingerprint and card["pretraining"]["steps"] == 4
+    assert card["pretraining"]["cost"] == cost  # what making it cost, measured around its training
     assert card["benchmark"]["per_seed"]["0"]["trail"] - card["benchmark"]["per_seed"]["0"]["scratch"] == \
         pytest.approx(2.0, abs=0.011)
     # against the null pool, unpaired (one run each: the distance of the means, no interval); paired beside it

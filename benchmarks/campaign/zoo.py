@@ -126,7 +126,8 @@ def card_meta(protocol: Protocol, init: str, maker: InitMaker, ckpt: Path, store
                         "data": f"simulated KITTI-format frames, `python -m pcdet_trail.datasets.synthetic --format "
                                 f"kitti --frames {protocol.pretrain_frames} --seed {protocol.pretrain_seed}` (the "
                                 f"train half: {protocol.pretrain_frames // 2} frames), labels never read",
-                        "seed": 0, "batch": PRETRAIN_BATCH, "steps": protocol.pretrain_iters, "threads": 1},
+                        "seed": 0, "batch": PRETRAIN_BATCH, "steps": protocol.pretrain_iters, "threads": 1,
+                        "cost": maker.cost(init)},  # wall / CPU seconds and peak memory of that training, or None
         "summary": summary,
         "probe": probe,
         "benchmark": block,

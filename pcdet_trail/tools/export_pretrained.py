@@ -2,7 +2,8 @@
 
 A TraIL-Det pre-training checkpoint (`TrailPretrain`) holds the backbone that a detector fine-tunes from, under
 the detector's module names (vfe, backbone_3d, map_to_bev, backbone_2d, ...), plus the pre-training heads
-(`trail_*`: the input projection, the TraIL MAE, the D&S head) and the optimizer state. `--pretrained_model`
+(`trail_*`: the input projection, the TraIL MAE, the D&S head; a peer method's own heads likewise,
+`PRETRAIN_HEAD_PREFIXES`) and the optimizer state. `--pretrained_model`
 loads matching names only, so the heads and the optimizer are dead weight, and so is `global_step` (the
 pre-training's step counter, which only counts: the detector counts its own steps from 0). This writes OpenPCDet's checkpoint
 layout `{epoch, it, model_state, version}` without them (xz-compressed when `--out` ends in `.pth.xz`, which every
@@ -30,6 +31,9 @@ from pcdet_trail.utils.common_utils import atomic_write_bytes
 from pcdet_trail.utils.errors import PcdetTrailError, UsageError
 
 PRETRAIN_HEAD_PREFIX = "trail_"  # TrailPretrain's own modules: not part of any detector
+# every pre-training's own top-level modules (TraIL-Det's and the peers' of `pcdet_trail/models/detectors/`):
+# projection heads, DepthContrast's momentum copy of the backbone and its key queue, Occupancy-MAE's decoder
+PRETRAIN_HEAD_PREFIXES = (PRETRAIN_HEAD_PREFIX, "point_contrast_", "depth_contrast_", "occupancy_decoder")
 CARD_SUFFIX = ".json"
 
 
@@ -42,8 +46,9 @@ def sha256_of(path: Path) -> str:
 
 
 def detector_state(model_state: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
-    """The tensors under a detector's module names: top-level modules `trail_*` and bare counters dropped."""
-    return {k: v for k, v in model_state.items() if "." in k and not k.startswith(PRETRAIN_HEAD_PREFIX)}
+    """The tensors under a detector's module names: the pre-training heads (`PRETRAIN_HEAD_PREFIXES`) and bare
+    counters dropped."""
+    return {k: v for k, v in model_state.items() if "." in k and not k.startswith(PRETRAIN_HEAD_PREFIXES)}
 
 
 def top_level_modules(state: Dict[str, torch.Tensor]) -> List[str]:

@@ -83,3 +83,18 @@ def test_bad_arguments_are_one_line(exported, tmp_path, capsys):
     assert "expected a name ending in .pth or .pth.xz" in capsys.readouterr().err
     assert export_pretrained.main(["--ckpt", str(tmp_path / "none.pth"), "--out", str(tmp_path / "x.pth")]) == 2
     assert "none.pth" in capsys.readouterr().err
+
+
+def test_the_peer_methods_heads_are_dropped_too():
+    """PointContrast's projection, DepthContrast's momentum backbone and queue, Occupancy-MAE's decoder: none is a
+    detector's module, and DepthContrast's key encoder alone would double the file."""
+    import torch
+
+    from pcdet_trail.tools.export_pretrained import detector_state
+
+    w = torch.zeros(1)
+    state = {"backbone_3d.conv1.weight": w, "backbone_2d.blocks.0.weight": w, "vfe.x": w, "global_step": w,
+             "point_contrast_head.weight": w, "depth_contrast_head.net.0.weight": w,
+             "depth_contrast_key.backbone.1.conv1.weight": w, "depth_contrast_queue.keys": w,
+             "occupancy_decoder.up.0.weight": w, "trail_mae.layers.0.weight": w}
+    assert sorted(detector_state(state)) == ["backbone_2d.blocks.0.weight", "backbone_3d.conv1.weight", "vfe.x"]
