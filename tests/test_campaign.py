@@ -115,6 +115,7 @@ def test_report_from_result_files(tmp_path):
             record["metrics"]["final_pbn"]["bootstrap_vs_scratch"] = {"replicates": 10, "std": 0.3 + 0.2 * sub}
         if init == "supervised":  # one init made once: every run carries the same cost
             record["init_cost"] = {"wall_s": 160.0, "cpu_s": 150.0, "max_rss_mb": 901.2, "threads": 1}
+            record["init_checkpoint"] = {"file": "b.pth", "sha256": "ab"[min(sub, 1)]}  # made on two machines
         store.write(spec, record)
     text = report.build(store, "v2")
     # the val frames' part of the paired std: root mean square of 0.3 and 0.5, 0.17 / 0.577^2 = 51 %
@@ -160,7 +161,7 @@ def test_report_from_result_files(tmp_path):
     methods = body.split(report.METHODS_BEGIN)[1].split(report.METHODS_END)[0].strip().splitlines()
     assert len(methods) == len(report.METHODS)  # every method has its row, measured or not
     sup_method = next(line for line in methods if line.startswith("| Positive control"))
-    assert "| 21.33 ± 1.53 |" in sup_method and sup_method.endswith("| 3 | 2.5 CPU-min, 901 MB peak (1 thread) |")
+    assert "| 21.33 ± 1.53 |" in sup_method and sup_method.endswith("| 3 (2 pre-trainings) | 2.5 CPU-min, 901 MB peak (1 thread) |")
     trail_method = next(line for line in methods if line.startswith("| TraIL-Det |"))
     assert "| not run yet |" in trail_method and "`cfgs/trail_models/second_tiny_kitti.yaml`" in trail_method
     assert "| Positive control: backbone trained with labels | 21.33 ± 1.53 | +10.00 ± " in body
@@ -278,11 +279,13 @@ def test_smoke_self_supervised_init_is_made_once_and_fingerprinted(tmp_path, mon
     assert set(exported) == set(state) and all(torch.equal(exported[k], state[k]) for k in state)
     assert card["pretraining"]["fingerprint"] == fingerprint and card["pretraining"]["steps"] == 4
     assert card["pretraining"]["cost"] == cost  # what making it cost, measured around its training
+    assert card["made_by"][1].startswith("OMP_NUM_THREADS=1 ") and "--seeded_train 0" in card["made_by"][1]
     assert card["benchmark"]["per_seed"]["0"]["trail"] - card["benchmark"]["per_seed"]["0"]["scratch"] == \
         pytest.approx(2.0, abs=0.011)
     # against the null pool, unpaired (one run each: the distance of the means, no interval); paired beside it
     assert card["benchmark"]["gain"] == "+2.00 (1 vs 1 runs, no interval)" and not card["benchmark"]["established"]
     assert card["benchmark"]["paired_gain"] == "+2.00 (n=1)" and card["benchmark"]["runs"] == 1
+    assert card["benchmark"]["pretrainings"] == 1 and card["benchmark"]["runs_of_this_file"] == 1
     assert card["benchmark"]["finetune"]["precision"] == get_protocol("smoke").precision
     assert any(line.startswith("TraIL-Det − the null pool") and "no gain is established" in line
                for line in card["summary"])
@@ -406,6 +409,42 @@ def test_partial_inits_keep_one_module_of_their_parent(tmp_path, monkeypatch):
     assert {"trail_3d", "trail_2d"} <= set(report.LABELS)
 
 
+def test_renormed_init_has_scratchs_norms_and_computes_the_same_function_in_training(tmp_path, monkeypatch):
+    """trail_renorm: each conv weight at the norm of scratch's own init; a conv feeding BatchNorm (batch statistics)
+    gives the same output, so only the optimizer's relative step changes."""
+    from benchmarks.campaign import inits
+
+    torch.manual_seed(0)
+    block = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3, bias=False), torch.nn.BatchNorm2d(4)).train()
+    pretrained = {f"backbone_2d.blocks.0.{k}": v * (3.0 if k == "0.weight" else 1.0)
+                  for k, v in block.state_dict().items()}
+    pretrained["dense_head.conv_cls.weight"] = torch.ones(2, 2)  # not transferred: left out of the file
+    reference = {k: torch.randn_like(v) if v.dim() >= 2 else v for k, v in pretrained.items()}
+    out = inits.renormed_state(pretrained, reference)
+    key = "backbone_2d.blocks.0.0.weight"
+    assert torch.allclose(out[key].norm(), reference[key].norm())
+    assert torch.equal(out["backbone_2d.blocks.0.1.bias"], pretrained["backbone_2d.blocks.0.1.bias"])
+    assert torch.equal(out["dense_head.conv_cls.weight"], pretrained["dense_head.conv_cls.weight"])
+    x = torch.randn(2, 3, 8, 8)
+    outputs = []
+    for state in (pretrained, out):
+        block.load_state_dict({k.split("blocks.0.")[1]: v for k, v in state.items() if "blocks.0." in k})
+        outputs.append(block(x))
+    assert torch.allclose(outputs[0], outputs[1], atol=1e-4)
+    # the maker: one file per nuisance seed beside the parent's folder, fingerprinted as the parent
+    parent = tmp_path / "trail_backbone.pth"
+    inits.write_backbone(pretrained, parent, {"epoch": 3, "it": 30})
+    maker = inits.InitMaker(tmp_path / "work", get_protocol("smoke"), lambda s, f: tmp_path, lambda *a: 0.0)
+    monkeypatch.setattr(maker, "pretrained", lambda init: parent if init == "trail" else None)
+    monkeypatch.setattr(inits, "random_backbone_state", lambda cfg, data, seed: reference)
+    path = maker.make(RunSpec("smoke", "trail_renorm", 0.2, 2, 2))
+    assert path.parent.name == maker.pretrained_dir("trail").name + "_renorm2"
+    assert maker.fingerprint("trail_renorm") == maker.fingerprint("trail")
+    saved = torch.load(path, map_location="cpu", weights_only=False)["model_state"]
+    assert torch.allclose(saved[key].norm(), reference[key].norm()) and "dense_head.conv_cls.weight" not in saved
+    assert "trail_renorm" in report.LABELS
+
+
 def test_use_amp_is_a_settable_cfg_key():
     from easydict import EasyDict
 
@@ -424,8 +463,10 @@ def test_fit_table_and_train_loss_end(tmp_path):
     for seed, (init, loss) in enumerate([("scratch", 1.0), ("scratch", 1.1), ("trail", 1.2), ("trail", 1.3)]):
         spec = RunSpec("v2", init, 0.2, seed, seed)
         store.write(spec, {**_record(spec, 0.0, 60.0 - 100.0 * (loss - 1.0)), "train_loss_end": loss})
+    far = RunSpec("v2", "scratch", 0.05, 9, 9)  # another label ratio is fitted on its own, not pooled
+    store.write(far, {**_record(far, 0.0, 90.0), "train_loss_end": 0.5})
     text = report.build(store, "v2")
-    assert "correlation **-1.00**, -10.0 mAP per +0.1 of loss" in text
+    assert "20% labels, 4 runs: correlation **-1.00**, -10.0 mAP per +0.1 of loss" in text
     assert "| Scratch | 2 | 1.050 | 55.00 |" in text and "| TraIL-Det | 2 | 1.250 | 35.00 |" in text
     from benchmarks.campaign.runner import Runner
 

@@ -50,6 +50,14 @@ PRETRAIN_BATCH = 1  # scenes per step (each gives two views)
 
 # an init that transfers part of another: name -> (parent init, the modules it keeps)
 PARTIAL_INITS = {"trail_3d": ("trail", ("backbone_3d",)), "trail_2d": ("trail", ("backbone_2d",))}
+# an init that is another's backbone with each conv weight rescaled to the norm of scratch's own init at the run's
+# nuisance seed: name -> parent init (`renormed`)
+RENORMED_INITS = {"trail_renorm": "trail"}
+
+
+def parent_init(init: str) -> str:
+    """The pre-trained init whose training `init` reuses (itself for every other init)."""
+    return RENORMED_INITS.get(init) or PARTIAL_INITS.get(init, (init,))[0]
 
 
 def kept_state(model_state: Dict, modules=TRANSFERRED_MODULES) -> Dict:
@@ -152,13 +160,15 @@ class InitMaker:
             return self.pretrained(spec.init)
         if spec.init in PARTIAL_INITS:
             return self.partial(spec.init)
+        if spec.init in RENORMED_INITS:
+            return self.renormed(spec.init, spec.nuisance_seed)
         raise SystemExit(f"campaign: error: init '{spec.init}' has no maker (scratch, supervised, random_reseed, "
                          f"scratch_jitter, "
-                         f"{', '.join(PRETRAINED_INITS + tuple(PARTIAL_INITS))})")
+                         f"{', '.join(PRETRAINED_INITS + tuple(PARTIAL_INITS) + tuple(RENORMED_INITS))})")
 
     def fingerprint(self, init: str) -> Optional[str]:
         """sha256 of the final pre-training cfg of a self-supervised init (data path left out), else None."""
-        init = PARTIAL_INITS.get(init, (init,))[0]
+        init = parent_init(init)
         if init not in PRETRAINED_INITS:
             return None
         from benchmarks.campaign.runner import cfg_sha256
@@ -188,10 +198,26 @@ class InitMaker:
         return write_backbone(ckpt["model_state"], backbone, {"epoch": ckpt.get("epoch"), "it": ckpt.get("it")},
                               modules)
 
+    def renormed(self, init: str, nuisance_seed: int) -> Path:
+        """The parent's backbone with every conv weight at the norm it has in scratch's own init (torch seed =
+        the nuisance seed), written beside the parent's folder (`renormed_state`)."""
+        from pcdet_trail.utils.checkpoint import load_checkpoint
+
+        parent = RENORMED_INITS[init]
+        out = self.pretrained_dir(parent).with_name(f"{self.pretrained_dir(parent).name}_renorm{nuisance_seed}")
+        backbone = out / "backbone.pth"
+        if backbone.is_file():
+            return backbone
+        ckpt = load_checkpoint(self.pretrained(parent))
+        data = self.data_for(self.protocol.sim_seed, self.protocol.kitti_frames)
+        scratch = random_backbone_state(self.protocol.detector_cfg, data, nuisance_seed)
+        return write_backbone(renormed_state(kept_state(ckpt["model_state"]), scratch), backbone,
+                              {"epoch": ckpt.get("epoch"), "it": ckpt.get("it")})
+
     def cost(self, init: str) -> Optional[Dict]:
         """What making `init` cost (`COST_FILE`: wall and CPU seconds, peak memory of its training, the machine), or
         None for inits that train nothing or whose training was not measured (made before 2026-12-25)."""
-        init = PARTIAL_INITS.get(init, (init,))[0]
+        init = parent_init(init)
         if init in PRETRAINED_INITS:
             where = self.pretrained_dir(init)
         elif init == "supervised":
@@ -265,4 +291,19 @@ def jittered(state: Dict, seed: int, scale: float = JITTER_SCALE) -> Dict:
             noise = torch.randn(value.shape, generator=gen, dtype=torch.float64)
             value = (value.double() * (1.0 + scale * noise)).to(value.dtype)
         out[key] = value
+    return out
+
+
+def renormed_state(state: Dict, reference: Dict) -> Dict:
+    """`state` with every conv weight (a parameter of >= 2 dims) of the transferred modules scaled to the norm of
+    the same tensor in `reference`. Every such conv of SECOND's backbones feeds a BatchNorm, so in training (batch
+    statistics) the rescaled backbone computes the same function as `state`; what changes is the optimizer's step
+    relative to the weights (Adam moves each weight by ~lr, so a weight 30 % larger moves 23 % less). It separates
+    "a pre-trained backbone fits slowly because its weights grew" from "... because of what its features hold"."""
+    out = dict(state)
+    for key, value in state.items():
+        if key.split(".")[0] in TRANSFERRED_MODULES and value.is_floating_point() and value.dim() >= 2:
+            norm = value.double().norm()
+            if norm > 0:
+                out[key] = (value.double() * (reference[key].double().norm() / norm)).to(value.dtype)
     return out

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from typing import Iterable, List, Sequence
 
 INITS = ("scratch", "supervised", "random_reseed", "trail", "trail_pc_views", "proposalcontrast", "pointcontrast",
-         "depthcontrast", "occupancy_mae", "trail_3d", "trail_2d", "scratch_jitter")
+         "depthcontrast", "occupancy_mae", "trail_3d", "trail_2d", "scratch_jitter", "trail_renorm")
 CONTROL_INITS = ("scratch", "supervised", "random_reseed")
 
 

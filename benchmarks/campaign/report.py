@@ -43,7 +43,8 @@ LABELS = {"scratch": "Scratch", "supervised": "Positive control: backbone traine
           "proposalcontrast": "ProposalContrast", "pointcontrast": "PointContrast",
           "depthcontrast": "DepthContrast", "occupancy_mae": "Occupancy-MAE",
           "trail_3d": "TraIL-Det's backbone_3d only", "trail_2d": "TraIL-Det's backbone_2d only",
-          "scratch_jitter": "Chaos control: scratch's own backbone nudged by 1e-6"}
+          "scratch_jitter": "Chaos control: scratch's own backbone nudged by 1e-6",
+          "trail_renorm": "TraIL-Det, conv weights rescaled to scratch's norms"}
 
 
 def value(record: Dict, weights: str = "final", cls: Optional[str] = None) -> Optional[float]:
@@ -394,12 +395,12 @@ def precision_table(store: ResultStore, protocol: str) -> List[str]:
             "|---|---|---:|---:|"] + rows + [""]
 
 
-def fit_table(records: Sequence[Dict], readout: str) -> List[str]:
+def fit_table(records: Sequence[Dict], readout: str, ratio: float = 0.2) -> List[str]:
     """How far each init's optimisation got (mean training loss over the last 10 % of the steps) beside its mAP,
     and the fit of mAP on that loss over every run: a strong slope says the schedule stops while the runs are still
     fitting, so the table ranks inits by how fast they train as much as by what they hold."""
-    runs = [(r["init"], r["train_loss_end"], value(r, readout)) for r in records
-            if r.get("train_loss_end") is not None and value(r, readout) is not None]
+    runs = [(r["init"], r["train_loss_end"], value(r, readout)) for r in records  # one label ratio: fewer labels
+            if r["ratio"] == ratio and r.get("train_loss_end") is not None and value(r, readout) is not None]  # fit lower
     if len(runs) < 3:
         return []
     losses, maps = [x for _, x, _ in runs], [y for _, _, y in runs]
@@ -411,7 +412,7 @@ def fit_table(records: Sequence[Dict], readout: str) -> List[str]:
         return []
     corr, slope = sxy / (sxx * syy) ** 0.5, sxy / sxx
     lines = [f"Training loss at the end (mean of the last 10 % of the steps) against {WEIGHT_LABELS[readout]} mAP, "
-             f"{len(runs)} runs: correlation **{corr:+.2f}**, {slope * 0.1:+.1f} mAP per +0.1 of loss.", "",
+             f"{ratio:.0%} labels, {len(runs)} runs: correlation **{corr:+.2f}**, {slope * 0.1:+.1f} mAP per +0.1 of loss.", "",
              "| init | runs | training loss at the end | mAP |", "|---|---:|---:|---:|"]
     for init in INITS:
         mine = [(x, y) for i, x, y in runs if i == init]
@@ -419,6 +420,38 @@ def fit_table(records: Sequence[Dict], readout: str) -> List[str]:
             lines.append(f"| {LABELS[init]} | {len(mine)} | {stats.mean([x for x, _ in mine]):.3f} | "
                          f"{stats.mean([y for _, y in mine]):.2f} |")
     return lines + [""]
+
+
+def fit_pair_table(records: Sequence[Dict], readout: str, ratio: float = 0.2) -> List[str]:
+    """Each init's training loss at the end minus scratch's at the same seeds (× 100, one machine). Unlike the mAP,
+    this number is fixed by the labelled subset (the frames the run fits), so pairing by seed cancels most of its
+    spread: the null inits' paired differences are the noise, and an init that fits the same frames slower or
+    faster than scratch shows it here before it shows in the mAP."""
+    mine = [r for r in records if r["ratio"] == ratio and r.get("train_loss_end") is not None]
+    scratch = select(mine, "scratch", ratio)
+
+    def pair(init: str) -> Optional[Dict]:
+        same, _ = seed_pairs(select(mine, init, ratio), scratch, readout)
+        return stats.paired({k: 100.0 * a["train_loss_end"] for k, (a, _) in same.items()},
+                            {k: 100.0 * b["train_loss_end"] for k, (_, b) in same.items()}) if same else None
+
+    rows, null_diffs = [], []
+    for init in INITS[1:]:
+        p = pair(init)
+        if p is None:
+            continue
+        if init in NULL_INITS:
+            null_diffs += p["diffs"]
+        per_seed = " ".join(f"{d:+.1f}" for d in p["diffs"])
+        rows.append(f"| {LABELS[init]} | {per_seed} | {stats.format_paired(p)} |")
+    if not rows:
+        return []
+    noise = (f"; the inits that must equal scratch differ from it by {_rms(null_diffs):.1f} (rms, "
+             f"{len(null_diffs)} pairs)") if null_diffs else ""
+    return [f"How fast each init fits the labelled frames: training loss at the end (mean of the last 10 % of the "
+            f"steps) × 100, minus scratch's at the same seeds, {ratio:.0%} labels, pairs of one machine{noise}; "
+            f"below 0 fits faster:", "",
+            "| init | per seed | paired (95 % interval) |", "|---|---|---|"] + rows + [""]
 
 
 def build(store: ResultStore, protocol: str) -> str:
@@ -448,7 +481,9 @@ def build(store: ResultStore, protocol: str) -> str:
         md += car_error_table(records, readout_of(protocol), ratio)
     md += schedule_table(store, protocol)
     md += precision_table(store, protocol)
-    md += fit_table(records, readout_of(protocol))
+    for ratio in sorted({r["ratio"] for r in records}):
+        md += fit_table(records, readout_of(protocol), ratio)
+        md += fit_pair_table(records, readout_of(protocol), ratio)
     return "\n".join(md) + "\n"
 
 
@@ -588,6 +623,12 @@ METHODS = {
 }
 
 
+def pretrainings(runs: Sequence[Dict]) -> int:
+    """How many different init files the runs loaded (sha256): a pre-training repeats bit for bit on one machine,
+    not across machines, so runs of several sessions hold several draws of the same recipe."""
+    return len({r["init_checkpoint"]["sha256"] for r in runs if r.get("init_checkpoint")})
+
+
 def methods_rows(store: ResultStore, protocol: str, ratio: float = 0.2) -> List[str]:
     """The README's methods table: each pre-training method, its pretext, its cfg, and what the protocol measured
     for it (mean, − the null pool on mAP and on Car AP over IoU 0.5–0.8, runs, pre-training cost), or "not run
@@ -607,7 +648,8 @@ def methods_rows(store: ResultStore, protocol: str, ratio: float = 0.2) -> List[
         car = pooled_runs(runs, null, readout, car_iou_value)
         rows.append(f"| {LABELS[init]} | {pretext} | `{cfg}` | {level} | "
                     f"{stats.format_welch(pooled) if pooled else '—'} | {stats.format_welch(car) if car else '—'} | "
-                    f"{len(vals)} | {init_cost_cell(runs)} |")
+                    f"{len(vals)}{f' ({pretrainings(runs)} pre-trainings)' if pretrainings(runs) > 1 else ''} | "
+                    f"{init_cost_cell(runs)} |")
     return rows
 
 

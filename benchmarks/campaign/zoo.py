@@ -38,7 +38,8 @@ def pretraining_checkpoint(maker: InitMaker, init: str) -> Path:
 NULL_POOL = "the null pool (every run of scratch, its 1e-6 nudge and re-seeded random backbones)"
 
 
-def benchmark_block(store: ResultStore, protocol: Protocol, init: str, ratio: float = 0.2) -> Dict:
+def benchmark_block(store: ResultStore, protocol: Protocol, init: str, ratio: float = 0.2,
+                    backbone_sha256: Optional[str] = None) -> Dict:
     """The init's runs at `ratio` against the null pool, unpaired (Welch), on the official mAP and on Car AP over IoU
     0.5-0.8: the comparison the campaign established (a run is one draw that any rounding re-draws, so pairing by
     seed cancels nothing, BENCHMARKS.md); beside it the per-seed figures and their paired difference, from the
@@ -69,8 +70,18 @@ def benchmark_block(store: ResultStore, protocol: Protocol, init: str, ratio: fl
             "finetune": {"frames": protocol.kitti_frames, "label_ratio": ratio, "batch": protocol.batch,
                          "steps": protocol.finetune_iters, "precision": protocol.precision},
             "against": NULL_POOL, "runs": len(mine), "gain": gain, "ci95": ci95, "established": established,
+            # a pre-training repeats bit for bit on one machine only: the runs may hold several draws of the recipe
+            "pretrainings": report.pretrainings(mine),
+            "runs_of_this_file": (sum((r.get("init_checkpoint") or {}).get("sha256") == backbone_sha256 for r in mine)
+                                  if backbone_sha256 else None),
             "gain_car_iou": stats.format_welch(car), "per_seed": per_seed,
             "paired_gain": report.format_pair(pairs)}
+
+
+def file_sha256(path: Path) -> str:
+    from pcdet_trail.tools.export_pretrained import sha256_of
+
+    return sha256_of(path)
 
 
 def gain_sentence(block: Dict, name: str = "TraIL-Det") -> str:
@@ -106,9 +117,13 @@ def card_meta(protocol: Protocol, init: str, maker: InitMaker, ckpt: Path, store
     from benchmarks.campaign.inits import PRETRAIN_CFGS
 
     run_log = maker.pretrained_dir(init) / "run.log"
-    command = run_log.read_text().splitlines()[0].lstrip("$ ").strip() if run_log.is_file() else None
+    commands = [line[2:].strip() for line in run_log.read_text().splitlines() if line.startswith("$ ")] \
+        if run_log.is_file() else []
+    command = commands[0] if commands else None  # the log's first command line (`runner.run_logged`)
     cfg_dump = maker.pretrained_dir(init) / Path(PRETRAIN_CFGS[init]).name
-    block = benchmark_block(store, protocol, init)
+    backbone = maker.pretrained_dir(init) / "backbone.pth"  # what the campaign's runs of this machine loaded
+    block = benchmark_block(store, protocol, init,
+                            backbone_sha256=file_sha256(backbone) if backbone.is_file() else None)
     summary = [f"pre-trained without labels by the campaign's init maker ({PRETRAIN_CFGS[init]}, "
                f"{protocol.pretrain_iters} steps of {PRETRAIN_BATCH} scene over the {protocol.pretrain_frames // 2} "
                f"train frames of simulator seed {protocol.pretrain_seed}); the init behind protocol "
