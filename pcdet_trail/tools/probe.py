@@ -13,6 +13,11 @@ is one sample; targets come from the ground-truth boxes:
   detector's direction classifier needs), axis (sin 2θ, cos 2θ), log size (dx, dy, dz) and the centre offset
   (box centre − cell centre, x and y); ridge regression, scored by R² on val (mean over the target's columns).
 
+Beside the read-outs, `erank` is the effective rank of the fit split's raw cell features (exp of the entropy of the
+normalised eigenvalues of their covariance; C for isotropic features, 1 for features on a line), and `erank_3d` the
+same of backbone_3d's BEV map (`spatial_features`, the input of backbone_2d): a pretext that collapses the features
+into a few directions shows here, whatever the read-outs still find in them.
+
 Features are standardised with the fit split's mean and std; `--bn frame` (default) runs BatchNorm on each
 frame's own statistics, so every initialisation is compared at the same feature scale (`running` uses the
 stored running statistics). Output: a table on the console, `probe.json`, `probe.md` and `probe.png` (bars per
@@ -104,13 +109,16 @@ class ProbeSet:
 
     features: np.ndarray
     targets: Dict[str, np.ndarray] = field(default_factory=dict)
+    features_3d: Optional[np.ndarray] = None  # (M', C') occupied cells of `spatial_features` (backbone_3d's BEV)
 
     @classmethod
     def concat(cls, parts: List["ProbeSet"]) -> "ProbeSet":
         if not parts:
             raise UsageError("probe: no frames to probe (an empty split?)")
+        has_3d = all(p.features_3d is not None for p in parts)
         return cls(np.concatenate([p.features for p in parts]),
-                   {k: np.concatenate([p.targets[k] for p in parts]) for k in parts[0].targets})
+                   {k: np.concatenate([p.targets[k] for p in parts]) for k in parts[0].targets},
+                   np.concatenate([p.features_3d for p in parts]) if has_3d else None)
 
 
 # ------------------------------------------------------------------------------------------------ read-outs
@@ -150,6 +158,17 @@ def probe_scores(fit: ProbeSet, score: ProbeSet, class_names: Sequence[str], reg
     return out
 
 
+def effective_rank(features: np.ndarray) -> float:
+    """exp(entropy) of the normalised eigenvalues of the covariance of `features` (M, C): between 1 and C."""
+    x = features.astype(np.float64)
+    x = x - x.mean(axis=0)
+    eig = np.clip(np.linalg.eigvalsh(x.T @ x / max(len(x), 1)), 0.0, None)
+    if eig.sum() <= 0:
+        return float("nan")
+    share = eig[eig > 0] / eig.sum()
+    return float(np.exp(-(share * np.log(share)).sum()))
+
+
 # ------------------------------------------------------------------------------------------------ features
 def _split_cfg(data_cfg, split: str):
     """A copy of DATA_CONFIG whose test mode reads `split`'s frames and infos (no augmentation, labels kept)."""
@@ -175,7 +194,8 @@ def build_model(cfg, dataset, ckpt: Optional[str], seed: int, logger: logging.Lo
 
 @torch.no_grad()
 def bev_features(model: torch.nn.Module, batch_dict: dict, bn: str) -> torch.Tensor:
-    """`spatial_features_2d` (B, C, H, W) of the modules before the dense head, BatchNorm per `bn`."""
+    """`spatial_features_2d` (B, C, H, W) of the modules before the dense head, BatchNorm per `bn` (the batch
+    dict keeps what the modules before wrote, `spatial_features` among them)."""
     model.train(bn == "frame")
     for module in model.module_list:
         if "spatial_features_2d" in batch_dict:
@@ -204,20 +224,35 @@ def collect(model: torch.nn.Module, dataset, bn: str, max_frames: Optional[int],
         occupied = occupied_cells(sample["points"][:, :2], dataset.point_cloud_range, height, width)
         gt = sample.get("gt_boxes", np.zeros((0, 8), dtype=np.float32))
         targets = cell_targets(cells[occupied], gt[:, :7], gt[:, 7].astype(np.int64), num_classes)
-        parts.append(ProbeSet(feats.reshape(channels, -1).t().numpy()[occupied], targets))
+        parts.append(ProbeSet(feats.reshape(channels, -1).t().numpy()[occupied], targets,
+                              _occupied_3d(batch.get("spatial_features"), sample, dataset.point_cloud_range)))
     return ProbeSet.concat(parts)
+
+
+def _occupied_3d(spatial: Optional[torch.Tensor], sample: dict, point_cloud_range) -> Optional[np.ndarray]:
+    """(M', C') backbone_3d's BEV map (`spatial_features`, (1, C', H', W')) at its occupied cells, or None."""
+    if spatial is None or spatial.dim() != 4:
+        return None
+    channels, height, width = spatial.shape[1:]
+    occupied = occupied_cells(sample["points"][:, :2], point_cloud_range, height, width)
+    return spatial[0].reshape(channels, -1).t().float().numpy()[occupied]
 
 
 # ------------------------------------------------------------------------------------------------ report
 def format_table(results: Dict[str, Dict[str, float]], class_names: Sequence[str], reg_name: str) -> str:
     cols = [f"{c} AP" for c in class_names] + [f"{t} R² ({reg_name})" for t in REGRESSION_TARGETS]
     keys = [f"{c}_ap" for c in class_names] + [f"{t}_r2" for t in REGRESSION_TARGETS]
+    if any("erank" in scores for scores in results.values()):
+        cols, keys = cols + ["effective rank"], keys + ["erank"]
+    if any("erank_3d" in scores for scores in results.values()):
+        cols, keys = cols + ["effective rank, backbone_3d's BEV"], keys + ["erank_3d"]
     lines = ["| initialisation | " + " | ".join(cols) + " |", "|---|" + "---:|" * len(cols)]
     for name, scores in results.items():
         lines.append(f"| {name} | " + " | ".join(f"{scores.get(k, float('nan')):.3f}" for k in keys) + " |")
     first = next(iter(results.values()), {})
     lines.append("| (share of positive cells) | " + " | ".join(f"{first.get(f'{c}_base', float('nan')):.3f}"
-                                                          for c in class_names) + " |" + " |" * len(REGRESSION_TARGETS))
+                                                          for c in class_names) + " |"
+                 + " |" * (len(cols) - len(class_names)))
     return "\n".join(lines)
 
 
@@ -306,6 +341,9 @@ def run(args: argparse.Namespace) -> Dict[str, Dict[str, float]]:
         fit, score = (collect(model, sets[s][0], args.bn, args.max_frames, sets[s][1])
                       for s in (args.fit_split, args.score_split))
         results[name] = probe_scores(fit, score, cfg.CLASS_NAMES, cfg.CLASS_NAMES.index(reg_name) + 1)
+        results[name]["erank"] = effective_rank(fit.features)
+        if fit.features_3d is not None:
+            results[name]["erank_3d"] = effective_rank(fit.features_3d)
         print(f"[probe] {name}: " + ", ".join(f"{k} {v:.3f}" for k, v in results[name].items()
                                               if not k.endswith("_base")), flush=True)
     out = Path(args.out)

@@ -107,6 +107,9 @@ def test_probe_command_scores_a_checkpoint_against_random_inits(tiny_kitti, tmp_
     saved = json.loads((out / "probe.json").read_text())
     assert saved["results"]["seed 7"]["Car_ap"] == pytest.approx(results["seed 7"]["Car_ap"])
     assert (out / "probe.png").stat().st_size > 1000 and "| seed 7 |" in (out / "probe.md").read_text()
+    for scores in results.values():  # both BEV maps' effective ranks, between 1 and their channels
+        assert 1.0 <= scores["erank"] <= cfg.MODEL.BACKBONE_2D.NUM_UPSAMPLE_FILTERS[0] * 2 + 1e-6
+        assert 1.0 <= scores["erank_3d"] <= cfg.MODEL.MAP_TO_BEV.NUM_BEV_FEATURES + 1e-6
 
 
 def test_probe_command_names_a_missing_checkpoint(tiny_kitti, tmp_path, capsys):
@@ -116,3 +119,15 @@ def test_probe_command_names_a_missing_checkpoint(tiny_kitti, tmp_path, capsys):
     with pytest.raises(UsageError, match="--reg_class"):
         probe.run(probe.parse_args(["--cfg_file", str(ROOT_DIR / "cfgs" / "kitti_models" / "second_tiny.yaml"),
                                     "--reg_class", "Truck", "--data_path", str(tiny_kitti)]))
+
+
+def test_effective_rank_counts_the_directions_the_features_use():
+    rng = np.random.default_rng(0)
+    assert probe.effective_rank(rng.normal(size=(20000, 8))) == pytest.approx(8.0, rel=0.02)
+    line = np.outer(rng.normal(size=5000), rng.normal(size=16))  # every cell on one direction
+    assert probe.effective_rank(line) == pytest.approx(1.0, abs=1e-3)
+    two = np.concatenate([rng.normal(size=(5000, 2)), np.zeros((5000, 14))], axis=1)
+    assert probe.effective_rank(two) == pytest.approx(2.0, rel=0.02)
+    assert np.isnan(probe.effective_rank(np.ones((10, 3))))  # no spread: no rank rather than a made-up one
+    table = probe.format_table({"pre": {"Car_ap": 0.5, "Car_base": 0.04, "erank": 5.7}}, ["Car"], "Car")
+    assert "| effective rank |" in table.splitlines()[0] and table.splitlines()[2].endswith("| 5.700 |")
