@@ -14,7 +14,7 @@ Logged every step by `TrailPretrain` (console line, TensorBoard / `scalars.jsonl
 * `ipd_acc` (from `DSLoss`): % of rows whose positive beats the hardest negative.
 
 `CollapseMonitor` turns the first two into a warning line when they fall below documented floors
-(`EMB_STD_FLOOR`, `RANK_FLOOR`) for `patience` steps in a row.
+(`EMB_STD_FLOOR`, `RANK_FLOOR`, and `RANK_DROP` of the rank's first value) for `patience` steps in a row.
 
 The shortcut measure (every `MODEL.TRAIL.HEALTH.INTERVAL` training steps, `ShortcutMonitor`): the IPD accuracy
 again, without gradients, once with view 2's geometry (its TraIL rows, neighbour offsets and masks) permuted over
@@ -41,6 +41,10 @@ import torch
 
 EMB_STD_FLOOR = 0.1  # health_emb_std below this: the embedding has (nearly) collapsed to a point
 RANK_FLOOR = 2.0  # health_rank below this: the centre features live on a line
+# health_rank below this share of its first value: the backbone's features have collapsed into a few directions
+# (dimensional collapse; the shipped TraIL-Det cfg falls from ~131 to ~25 within 50 steps, and the probe's
+# effective rank of its backbone_3d BEV map is 8.5 against ~37 for random and supervised backbones, BENCHMARKS.md)
+RANK_DROP = 0.25
 SOLVED_ACC = 90.0  # ipd_acc (%) from which the pretext counts as solved
 USED_MARGIN = 5.0  # points an input's permutation must cost for the input to count as used
 CHANCE_FACTOR = 5.0  # ipd_acc below this many times chance after the warm-up: still at chance
@@ -100,14 +104,21 @@ class CollapseMonitor:
         self.logger = logger or logging.getLogger("pcdet_trail")
         self.bad_steps = 0
         self.warnings = 0
+        self.first_rank: Optional[float] = None  # health_rank of the first step: the random backbone's
 
     def update(self, scalars: Dict[str, float]) -> Optional[str]:
         """Feed one step's scalars; returns the warning text when one is logged, else None."""
         reasons = []
         if scalars.get("health_emb_std", 1.0) < EMB_STD_FLOOR:
             reasons.append(f"instance-embedding std {scalars['health_emb_std']:.3f} (x sqrt(E)) < {EMB_STD_FLOOR}")
-        if scalars.get("health_rank", RANK_FLOOR) < RANK_FLOOR:
-            reasons.append(f"effective rank of the centre features {scalars['health_rank']:.2f} < {RANK_FLOOR}")
+        rank = scalars.get("health_rank")
+        if rank is not None and rank == rank and self.first_rank is None:
+            self.first_rank = float(rank)
+        if rank is not None and rank < RANK_FLOOR:
+            reasons.append(f"effective rank of the centre features {rank:.2f} < {RANK_FLOOR}")
+        elif rank is not None and self.first_rank and rank < RANK_DROP * self.first_rank:
+            reasons.append(f"effective rank of the centre features fell to {rank:.1f} from {self.first_rank:.1f} "
+                           f"at the start (< {RANK_DROP:.0%}: the features use few directions)")
         self.bad_steps = self.bad_steps + 1 if reasons else 0
         due = self.bad_steps == self.patience or (self.bad_steps > self.patience
                                                   and (self.bad_steps - self.patience) % self.repeat == 0)

@@ -57,6 +57,9 @@ def test_collapse_monitor_warns_after_patience_then_every_repeat(caplog):
     assert sum("collapsing" in r.getMessage() for r in caplog.records) == 3
     low_rank = health.CollapseMonitor(patience=1)
     assert "effective rank" in low_rank.update({"health_emb_std": 0.8, "health_rank": 1.2})
+    dropping = health.CollapseMonitor(patience=2)  # the rank falls far below its value at the start
+    said = [dropping.update({"health_emb_std": 1.0, "health_rank": r}) for r in (131.0, 60.0, 25.0, 25.5)]
+    assert said[:3] == [None, None, None] and "fell to 25.5 from 131.0" in said[3]
 
 
 def test_permute_view2_leaves_view1_and_reorders_view2():
