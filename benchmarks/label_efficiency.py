@@ -111,6 +111,9 @@ VARIANTS: Dict[str, Optional[List[str]]] = {
     "trail_slots": ["MODEL.TRAIL.DESCRIPTOR.POINTS", "slots"],
     # the shipped tiny cfg of 2026-12-24 afternoon: ProposalContrast's per-view flips and any yaw (its campaign rows,
     # protocol v2, were measured under the name `trail` and moved here when the cfg changed to heading-keeping views)
+    # the shipped cfg at a tenth of its pre-training LR (3e-4 peak): its backbone features keep ~75 of ~131
+    # directions over the first 100 steps where 3e-3 collapses them to ~30, at the same IPD accuracy (2026-12-25)
+    "trail_lr3e4": ["OPTIMIZATION.LR", "0.0003"],
     "trail_pc_views": ["DATA_CONFIG.TRAIL_VIEWS.VIEW_AUG.FLIP_X", "True", "DATA_CONFIG.TRAIL_VIEWS.VIEW_AUG.FLIP_Y",
                        "True", "DATA_CONFIG.TRAIL_VIEWS.VIEW_AUG.ROT_RANGE", "-3.14159265,3.14159265"],
 }

@@ -723,7 +723,7 @@ def test_welch_matches_scipy_and_the_pool_column_stays_on_one_machine(tmp_path):
         store.write(spec, _record(spec, v, v, cpu=f"cpu {cpu}"))
     row = next(line for line in report.build(store, "v2").splitlines() if line.startswith("| Positive control"))
     # 75 vs (60, 70, 65) on machine A; machine B's 99 stays out of the pool
-    assert row.endswith(stats.format_welch(stats.welch([74.0, 76.0], [60.0, 70.0, 65.0])) + " |")
+    assert row.endswith(stats.format_welch(stats.welch([74.0, 76.0], [60.0, 70.0, 65.0])) + " | — |")  # no cost
     assert "+10.00 ± 3.06 SE" in row and "(2 vs 3 runs)" in row
     # the unpaired design's power: 2 sqrt(5^2 / 20 + 1.414^2 / 5) = 2.57
     assert "scratch spreads 5.00 (n=3), the positive control 1.41 (n=2); a pool of 20 scratch runs, shared by every " \

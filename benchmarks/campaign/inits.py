@@ -109,7 +109,8 @@ def pretrain_train_args(protocol: Protocol, init: str, data: Path, out_dir: Path
 
 
 # self-supervised init -> its pre-training cfg (the peers: issue 35's methods on the same backbone, frames and steps)
-PRETRAIN_CFGS = {"trail": PRETRAIN_CFG, "trail_pc_views": PRETRAIN_CFG, "proposalcontrast": PRETRAIN_CFG,
+PRETRAIN_CFGS = {"trail": PRETRAIN_CFG, "trail_pc_views": PRETRAIN_CFG, "trail_lr3e4": PRETRAIN_CFG,
+                 "proposalcontrast": PRETRAIN_CFG,
                  "pointcontrast": "cfgs/peer_models/second_tiny_pointcontrast_kitti.yaml",
                  "depthcontrast": "cfgs/peer_models/second_tiny_depthcontrast_kitti.yaml",
                  "occupancy_mae": "cfgs/peer_models/second_tiny_occupancy_mae_kitti.yaml"}

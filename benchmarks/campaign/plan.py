@@ -20,7 +20,8 @@ from dataclasses import dataclass
 from typing import Iterable, List, Sequence
 
 INITS = ("scratch", "supervised", "random_reseed", "trail", "trail_pc_views", "proposalcontrast", "pointcontrast",
-         "depthcontrast", "occupancy_mae", "trail_3d", "trail_2d", "scratch_jitter", "trail_renorm")
+         "depthcontrast", "occupancy_mae", "trail_3d", "trail_2d", "scratch_jitter", "trail_renorm",
+         "trail_lr3e4")
 CONTROL_INITS = ("scratch", "supervised", "random_reseed")
 
 

@@ -44,7 +44,8 @@ LABELS = {"scratch": "Scratch", "supervised": "Positive control: backbone traine
           "depthcontrast": "DepthContrast", "occupancy_mae": "Occupancy-MAE",
           "trail_3d": "TraIL-Det's backbone_3d only", "trail_2d": "TraIL-Det's backbone_2d only",
           "scratch_jitter": "Chaos control: scratch's own backbone nudged by 1e-6",
-          "trail_renorm": "TraIL-Det, conv weights rescaled to scratch's norms"}
+          "trail_renorm": "TraIL-Det, conv weights rescaled to scratch's norms",
+          "trail_lr3e4": "TraIL-Det, pre-trained at a tenth of the LR (3e-4)"}
 
 
 def value(record: Dict, weights: str = "final", cls: Optional[str] = None) -> Optional[float]:
