@@ -108,8 +108,11 @@ def probe_lines(probe: Optional[Dict]) -> List[str]:
     def fmt(key: str) -> str:
         return (f"{probe[ours][key]:.3f} vs " + ", ".join(f"{probe[o][key]:.3f} ({o})" for o in others))
 
-    return [f"linear probe of frozen BEV features: Car-cell AP {fmt('Car_ap')}; Car centre-offset R² "
-            f"{fmt('offset_r2')}"]
+    line = (f"linear probe of frozen BEV features: Car-cell AP {fmt('Car_ap')}; Car centre-offset R² "
+            f"{fmt('offset_r2')}")
+    if all("erank_3d" in probe[name] for name in probe):  # probes of 2026-12-25 on
+        line += f"; effective rank of backbone_3d's BEV map {fmt('erank_3d')}"
+    return [line]
 
 
 def card_meta(protocol: Protocol, init: str, maker: InitMaker, ckpt: Path, store: ResultStore, out: Path,
