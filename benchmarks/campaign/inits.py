@@ -27,6 +27,13 @@
   `backbone_2d` alone; the other module keeps the run's own random init, which is scratch's at the same seeds
   (the model is built under the run's seed before the checkpoint loads). A pair with scratch then differs in one
   module only. Fingerprinted as their parent init.
+* `trail_renorm` (is it the weights' scale?): TraIL-Det's backbone with every conv weight rescaled to its norm in
+  scratch's own init at the run's nuisance seed (`renormed_state`). Each of those convs feeds a BatchNorm, so the
+  network computes the same function in training; only the optimizer's step relative to the weights changes. A
+  TraIL-Det backbone fits the labelled frames slower than scratch (`report.fit_pair_table`): if `trail_renorm`
+  fits like scratch, the grown weights are why; if like `trail`, what the features hold is.
+* `trail_lr3e4` (is it the collapse?): the shipped cfg pre-trained at a tenth of its LR, where the backbone's
+  features keep most of their directions (`health_rank`, the probe's `erank_3d`). Fingerprinted as its own init.
 """
 from __future__ import annotations
 
