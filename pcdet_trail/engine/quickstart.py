@@ -59,7 +59,7 @@ DIFFICULTIES = ("easy", "moderate", "hard")
 # (the README's measurement); a TrailPretrain iteration (2 scenes, 4 views) measured 0.8x its CPU time.
 SEC_PER_FRAME_SIM = 0.8
 SEC_PER_ITER = {"pretrain": 1.0, "finetune": 1.0, "finetune_parallel": 1.6}  # parallel: two runs, a core each
-HEADLINE_PROTOCOL = "v2_s800"  # the campaign protocol whose figures close the quickstart (benchmarks/results/v2_s800)
+HEADLINE_PROTOCOL = "v2_s800_bf16"  # the campaign protocol whose figures close the quickstart (its default on a bf16 CPU)
 ZOO_CKPT = "model_zoo/second_tiny_trail_sim_kitti.pth.xz"  # its card: model_zoo/second_tiny_trail_sim_kitti.json
 PRETRAIN_SEED = 0  # torch / numpy seed of the pre-training (the model zoo entry's)
 UNLABELED_SEED = 7  # simulator seed of the unlabelled pre-training set (the model zoo entry's; fine-tuning set: 0)

@@ -329,22 +329,24 @@ def test_the_fine_tunings_take_the_chosen_precision(tmp_path):
 
 
 def test_the_protocol_v2_figures_come_from_the_result_files(tmp_path):
-    """The quickstart prints what benchmarks/results/v2_s800 holds: each init's paired difference with its interval,
+    """The quickstart prints what benchmarks/results/<HEADLINE_PROTOCOL> holds: each init's paired difference with its interval,
     that TraIL-Det is not measured there until it is, and that one run is not the result."""
-    from pcdet_trail.engine.quickstart import campaign_lines
+    from pcdet_trail.engine.quickstart import HEADLINE_PROTOCOL, campaign_lines
+
+    proto = HEADLINE_PROTOCOL  # the campaign's default protocol on a bf16 CPU
 
     assert "no finished runs" in campaign_lines(tmp_path)[0]
     for init, seed, value in [("scratch", 0, 10.0), ("scratch", 1, 12.0), ("supervised", 0, 20.0),
                               ("supervised", 1, 21.0), ("random_reseed", 0, 10.5), ("random_reseed", 1, 11.0)]:
         run_id = f"second_{init}_r20_sub{seed}_nui{seed}"
         metrics = {"mAP_3d_R40": value, "mAP_3d_R11": value, "ap": {}}
-        record = {"schema": 1, "run_id": run_id, "protocol": "v2_s800", "init": init, "ratio": 0.2, "subset_seed": seed,
+        record = {"schema": 1, "run_id": run_id, "protocol": proto, "init": init, "ratio": 0.2, "subset_seed": seed,
                   "nuisance_seed": seed, "metrics": {"final": metrics, "ema": metrics, "final_pbn": metrics}, "command": "python ...",
                   "cfg_sha256": "0" * 64, "cpu": "cpu A", "torch": "2.13.0", "threads": 1, "wall_s": 1.0}
-        (tmp_path / "v2_s800").mkdir(exist_ok=True)
-        (tmp_path / "v2_s800" / f"{run_id}.json").write_text(json.dumps(record))
+        (tmp_path / proto).mkdir(exist_ok=True)
+        (tmp_path / proto / f"{run_id}.json").write_text(json.dumps(record))
     text = "\n".join(campaign_lines(tmp_path))
     assert "scratch 11.00 moderate mAP over 2 seeds" in text
     assert "Positive control: backbone trained with labels − scratch: +9.50 ± 0.50 SE, 95 % [" in text
-    assert "TraIL-Det has not been measured on protocol v2_s800 yet" in text
+    assert f"TraIL-Det has not been measured on protocol {proto} yet" in text
     assert "differ by 1.06 mAP (paired std over 2 seeds)" in text  # std of +0.5 and -1.0
