@@ -225,7 +225,11 @@ def test_the_benchmarks_figures_are_printed_only_for_the_cards_settings(tmp_path
     real = json.loads((REPO / "model_zoo" / "second_tiny_trail_sim_kitti.json").read_text())["benchmark"]
     lines = Quickstart(parse_args(["--out", str(tmp_path)])).benchmark_lines()
     assert real["gain"] in lines[0]
-    assert ("no gain is established" in lines[0]) == (not real["established"] or real["ci95"][0] <= 0)
+    if not real["established"]:
+        expected = "no gain is established"
+    else:  # the interval excludes 0 on one side or the other
+        expected = "a gain is established" if real["ci95"][0] > 0 else "a loss is established"
+    assert expected in lines[0]
     card = {"benchmark": {"where": "BENCHMARKS.md, protocol x", "protocol": "x", "established": False,
                           "ci95": [-3.0, 1.0], "gain": "-1.00 ± 0.50 SE, 95 % [-3.00, +1.00] (n=3, above in 1)",
                           "finetune": {"frames": 80, "label_ratio": 0.2, "batch": 2, "steps": 400},
