@@ -760,7 +760,7 @@ def test_divergence_starts_at_the_nudge_and_is_measured_every_epoch(tmp_path):
         assert (tmp_path / "repeat" / "divergence_seed1" / folder / "run.log").read_text().count("pretrained") >= 1
 
 
-def test_zoo_probe_line_names_the_entry_against_the_others():
+def test_zoo_probe_line_names_the_entry_against_the_others(tmp_path):
     from benchmarks.campaign import zoo
 
     probe = {"ours": {"Car_ap": 0.75, "offset_r2": 0.65, "erank_3d": 8.5},
@@ -768,5 +768,10 @@ def test_zoo_probe_line_names_the_entry_against_the_others():
     line = zoo.probe_lines(probe)[0]
     assert "Car-cell AP 0.750 vs 0.360 (random init, seed 0)" in line
     assert line.endswith("effective rank of backbone_3d's BEV map 8.500 vs 36.400 (random init, seed 0)")
+    own, ref = Path(tmp_path) / "own.json", Path(tmp_path) / "ref.json"
+    own.write_text(json.dumps({"results": {"ours": probe["ours"]}}))
+    ref.write_text(json.dumps({"results": {"TraIL": {"Car_ap": 0.1}, **probe}}))  # "ours" again: skipped
+    assert list(zoo.merged_probe([own, ref])) == ["ours", "TraIL", "random init, seed 0"]
+    assert zoo.merged_probe([own, ref])["ours"] == probe["ours"]
     del probe["ours"]["erank_3d"]  # an older probe: no rank, no claim
     assert "effective rank" not in zoo.probe_lines(probe)[0] and zoo.probe_lines(None) == []

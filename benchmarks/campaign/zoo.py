@@ -2,7 +2,7 @@
 the detector's modules (`python -m pcdet_trail.tools.export_pretrained`), with a card that holds the command that
 made it, its data and seeds, its linear probe and the protocol's figures for it, seed by seed.
 
-    python -m benchmarks.campaign.zoo --init trail --protocol v2_s800 --probe output/probe_zoo/probe.json \\
+    python -m benchmarks.campaign.zoo --init trail --protocol v2_s800_bf16 --probe output/probe_zoo/probe.json \\
         --out model_zoo/second_tiny_trail_sim_kitti.pth.xz
 
 The card's `benchmark` block is rebuilt from the committed result files (`benchmarks/results/<protocol>/`): the
@@ -152,7 +152,17 @@ def card_meta(protocol: Protocol, init: str, maker: InitMaker, ckpt: Path, store
     }
 
 
-def make_entry(protocol_name: str, init: str, work: Path, results: Path, out: Path, probe_json: Optional[Path],
+def merged_probe(paths: Sequence[Path]) -> Dict:
+    """The rows of several probe.json files in order (the entry's own probe first, then references measured on the
+    same frames, e.g. the supervised and random rows of an earlier probe); a name seen before is skipped."""
+    rows: Dict = {}
+    for path in paths:
+        for name, scores in json.loads(Path(path).read_text())["results"].items():
+            rows.setdefault(name, scores)
+    return rows
+
+
+def make_entry(protocol_name: str, init: str, work: Path, results: Path, out: Path, probe_json: Sequence[Path],
                argv: Sequence[str] = ()) -> Dict:
     from benchmarks.campaign.runner import Runner
     from pcdet_trail.tools import export_pretrained
@@ -163,7 +173,7 @@ def make_entry(protocol_name: str, init: str, work: Path, results: Path, out: Pa
     store = ResultStore(results)
     maker = Runner(protocol, work, store).inits
     ckpt = pretraining_checkpoint(maker, init)
-    probe = json.loads(probe_json.read_text())["results"] if probe_json is not None else None
+    probe = merged_probe(probe_json) if probe_json else None
     meta = card_meta(protocol, init, maker, ckpt, store, out, probe, argv)
     with tempfile.TemporaryDirectory() as tmp:
         meta_file = Path(tmp) / "meta.json"
@@ -180,7 +190,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--protocol", default="v2_s800", choices=sorted(PROTOCOLS))
     p.add_argument("--work", type=Path, default=Path("output/campaign"))
     p.add_argument("--results", type=Path, default=DEFAULT_RESULTS)
-    p.add_argument("--probe", type=Path, default=None, help="probe.json of `python -m pcdet_trail.tools.probe`")
+    p.add_argument("--probe", type=Path, nargs="+", default=None,
+                   help="probe.json of `python -m pcdet_trail.tools.probe` (the entry's row first); more files add "
+                        "their rows after it as references (same frames and settings)")
     p.add_argument("--out", type=Path, required=True, help="model_zoo/<name>.pth.xz")
     args = p.parse_args(argv)
     card = make_entry(args.protocol, args.init, args.work, args.results, args.out, args.probe, argv)
