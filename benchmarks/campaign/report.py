@@ -14,6 +14,7 @@ of one machine: the same seed on another ISA rounds differently, and the pair wo
 from __future__ import annotations
 
 import math
+import textwrap
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
@@ -509,7 +510,7 @@ def plot(store: ResultStore, protocol: str, out: Path) -> Optional[Path]:
                 if vals:
                     ax.hlines(stats.mean(vals), x + dx - 0.1, x + dx + 0.1, color=color)
         ax.set_xticks(range(len(inits)))
-        ax.set_xticklabels([LABELS.get(i, i).split(":")[0] for i in inits], fontsize=8)
+        ax.set_xticklabels([textwrap.fill(LABELS.get(i, i).split(":")[0], 18) for i in inits], fontsize=7)
         ax.set_ylabel("moderate mAP, 3D R40 (%)")
         ax.set_title(f"protocol {protocol}, 20 % labels: every run (bars: means)")
         ax.grid(alpha=0.3, axis="y")
