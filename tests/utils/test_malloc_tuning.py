@@ -51,8 +51,8 @@ print(json.dumps({"faults": faults[-1], "state": state}))
 '''
 
 
-def _run(code: str, *args: str, tuning: str) -> str:
-    env = dict(os.environ, PYTHONPATH=str(REPO), OMP_NUM_THREADS="1", **{malloc_tuning.ENV: tuning})
+def _run(code: str, *args: str, tuning: str, **extra_env: str) -> str:
+    env = dict(os.environ, PYTHONPATH=str(REPO), OMP_NUM_THREADS="1", **{malloc_tuning.ENV: tuning}, **extra_env)
     proc = subprocess.run([sys.executable, "-c", code, *args], env=env, capture_output=True, text=True, cwd=str(REPO))
     assert proc.returncode == 0, proc.stderr[-2000:]
     return proc.stdout
@@ -61,11 +61,13 @@ def _run(code: str, *args: str, tuning: str) -> str:
 @needs_glibc
 def test_freed_large_tensors_are_reused_not_faulted_again():
     tuned = _run(FAULTS, tuning="1").splitlines()
-    default = _run(FAULTS, tuning="0").splitlines()
+    # the control: every large block mmapped afresh, as glibc's default does until its dynamic threshold has grown
+    # past the block (how far it has grown depends on the process's history, so the default itself is no control)
+    mapped = _run(FAULTS, tuning="0", MALLOC_MMAP_THRESHOLD_="65536").splitlines()
     pages = 5 * (40 << 20) // 4096  # what five steps of fresh mappings cost
     assert int(tuned[0]) < 0.5 * pages, tuned  # (posix_memalign's padding lets some requests miss a freed block)
-    assert int(default[0]) > 0.8 * pages, default  # glibc's default mmaps them afresh (the cost removed)
-    assert tuned[1].startswith("malloc: freed memory kept for reuse") and "=0" in default[1]
+    assert int(mapped[0]) > 0.8 * pages, mapped  # the counter sees fresh mappings: the cost the tuning removes
+    assert tuned[1].startswith("malloc: freed memory kept for reuse") and "=0" in mapped[1]
 
 
 @needs_glibc
